@@ -1,0 +1,510 @@
+"""The armreg CAN protocol: frames built and checked through the DBC, with alive counter and CRC-8.
+
+The DBC (``dbc/armreg.dbc``) is the single source of truth for every frame. This module adds
+what a DBC cannot state: the end-to-end protection (alive counter and CRC-8 SAE J1850 over
+the frame ID and the data bytes) and the receiver's checks. A hostile frame never raises
+here: :meth:`FrameChecker.check` answers with a :class:`Rejection` and its reason.
+
+Message names follow ``DRIVE<n>_<KIND>`` for per-drive frames (ID = base + n) and plain
+``<KIND>`` for broadcasts; code refers to frames by kind and node id.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import math
+import re
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from enum import IntEnum
+from importlib import resources
+from typing import Any
+
+import can
+from cantools.database.can import Database, Message, Signal
+from crccheck.crc import Crc8SaeJ1850
+
+from armreg_embedded.typechecking import NodeId, Seconds
+
+_DRIVE_MESSAGE = re.compile(r"^DRIVE(\d+)_(\w+)$")
+
+
+class PowerState(IntEnum):
+    """CiA 402-like power state of a drive (DBC value table ``power_state``)."""
+
+    DISABLED = 0
+    READY = 1
+    ENABLED = 2
+    QUICK_STOP = 3
+    FAULT_REACTION = 4
+    FAULT = 5
+
+
+class DriveMode(IntEnum):
+    """Operating mode of a drive (DBC value table ``mode``); NONE in a command keeps the mode."""
+
+    NONE = 0
+    POSITION = 1
+    VOLTAGE = 2
+    FREE = 3
+
+
+class DriveCommand(IntEnum):
+    """Power-state command to a drive (DBC value table ``command``)."""
+
+    NOP = 0
+    SHUTDOWN = 1
+    ENABLE = 2
+    DISABLE = 3
+    QUICK_STOP = 4
+    FAULT_RESET = 5
+    REPORT_VERSION = 6
+
+
+class FaultCode(IntEnum):
+    """Latched drive fault (DBC value table ``fault_code``)."""
+
+    NONE = 0
+    WATCHDOG = 1
+    ESTOP = 2
+    POSITION_LIMIT = 3
+    VELOCITY_LIMIT = 4
+
+
+class RejectReason(IntEnum):
+    """Why a received frame was not acted on (DBC value table ``last_reject``)."""
+
+    NONE = 0
+    BAD_DLC = 1
+    BAD_CRC = 2
+    STALE_COUNTER = 3
+    REPEATED_COUNTER = 4
+    NOT_FINITE = 5
+    UNKNOWN_ID = 6
+    BAD_FRAME_TYPE = 7
+    UNDECODABLE = 8
+    UNKNOWN_CHOICE = 9
+
+
+class ParamOperation(IntEnum):
+    """Parameter request operation (DBC value table ``operation``)."""
+
+    READ = 1
+    WRITE = 2
+
+
+class ParamError(IntEnum):
+    """Parameter acknowledgement result (DBC value table ``error``)."""
+
+    OK = 0
+    UNKNOWN_PARAMETER = 1
+    OUT_OF_RANGE = 2
+    READ_ONLY = 3
+    WRONG_STATE = 4
+    BAD_OPERATION = 5
+
+
+#: Which Python enum mirrors which DBC value table; checked when the DBC loads.
+_VALUE_TABLES: dict[str, type[IntEnum]] = {
+    "power_state": PowerState,
+    "mode": DriveMode,
+    "command": DriveCommand,
+    "fault_code": FaultCode,
+    "last_reject": RejectReason,
+    "operation": ParamOperation,
+    "error": ParamError,
+}
+
+
+class ProtocolError(ValueError):
+    """The DBC and this code disagree, or a frame cannot be built from the given values."""
+
+
+@dataclass(frozen=True)
+class Frame:
+    """An accepted frame, decoded.
+
+    Attributes
+    ----------
+    kind : str
+        Message kind, e.g. ``"FEEDBACK"`` or ``"ESTOP"``.
+    node_id : int or None
+        Drive node id for per-drive frames, None for broadcasts.
+    signals : dict
+        Physical signal values (units as in the DBC); value-table signals as integers.
+    timestamp : float
+        Reception time, s, as the bus reported it.
+    """
+
+    kind: str
+    node_id: NodeId | None
+    signals: dict[str, float]
+    timestamp: Seconds
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """A frame that was refused, with the reason; nothing was acted on.
+
+    Attributes
+    ----------
+    arbitration_id : int
+        The frame's CAN ID.
+    reason : RejectReason
+        Why it was refused.
+    detail : str
+        One line for a log or an operator.
+    timestamp : float
+        Reception time, s.
+    """
+
+    arbitration_id: int
+    reason: RejectReason
+    detail: str
+    timestamp: Seconds
+
+
+@dataclass(frozen=True)
+class _MessageInfo:
+    kind: str
+    node_id: NodeId | None
+    message: Message
+    choices: dict[str, frozenset[int]]
+    float_signals: tuple[str, ...]
+    ranges: dict[str, tuple[float, float]]
+    has_counter: bool
+    crc_byte: int | None
+
+
+def frame_bits(dlc: int, extended: bool = False) -> int:
+    """Return the worst-case length of a classic CAN data frame on the wire, in bits.
+
+    Counts SOF to EOF with the most stuff bits the frame can need (one per four bits after the
+    first of the stuffed region, SOF to CRC) plus the 3-bit interframe space.
+
+    Parameters
+    ----------
+    dlc : int
+        Data length, bytes (0 … 8).
+    extended : bool
+        True for a 29-bit identifier.
+    """
+    fixed, stuffed = (67, 54) if extended else (47, 34)
+    payload = 8 * dlc
+    return fixed + payload + (stuffed + payload - 1) // 4
+
+
+def dbc_text() -> str:
+    """Return the text of the packaged DBC file."""
+    return (resources.files("armreg_embedded.dbc") / "armreg.dbc").read_text(encoding="utf-8")
+
+
+@functools.cache
+def dbc_sha256() -> str:
+    """Return the SHA-256 (hex) of the packaged DBC file."""
+    return hashlib.sha256(dbc_text().encode("utf-8")).hexdigest()
+
+
+def dbc_hash32() -> int:
+    """Return the first 4 bytes of the DBC's SHA-256 as an unsigned little-endian integer."""
+    return int.from_bytes(bytes.fromhex(dbc_sha256())[:4], "little")
+
+
+@functools.cache
+def database() -> Database:
+    """Load the packaged DBC strictly and check its value tables against the enums here.
+
+    Raises
+    ------
+    ProtocolError
+        If a value table differs from the enum that mirrors it.
+    """
+    db = Database(strict=True)
+    db.add_dbc_string(dbc_text())
+    for message in db.messages:
+        for signal in message.signals:
+            enum = _VALUE_TABLES.get(signal.name)
+            if enum is None:
+                continue
+            table = {int(v): str(k) for v, k in (signal.choices or {}).items()}
+            expected = {m.value: m.name for m in enum}
+            if table != expected:
+                raise ProtocolError(
+                    f"DBC value table {message.name}.{signal.name} differs from {enum.__name__}"
+                )
+    return db
+
+
+def dbc_attribute(name: str) -> int:
+    """Return a global integer attribute of the DBC (``BA_ "name" value;``)."""
+    specifics = database().dbc
+    if specifics is None or name not in specifics.attributes:
+        raise ProtocolError(f"the DBC has no global attribute {name}")
+    return int(specifics.attributes[name].value)
+
+
+def protocol_version() -> int:
+    """Return the protocol version, the DBC's global attribute ``ProtocolVersion``."""
+    return dbc_attribute("ProtocolVersion")
+
+
+def bitrate() -> int:
+    """Return the nominal bitrate, bit/s, the DBC's global attribute ``Baudrate``."""
+    return dbc_attribute("Baudrate")
+
+
+@functools.cache
+def _catalogue() -> tuple[dict[tuple[str, NodeId | None], _MessageInfo], dict[int, _MessageInfo]]:
+    by_kind: dict[tuple[str, NodeId | None], _MessageInfo] = {}
+    by_id: dict[int, _MessageInfo] = {}
+    for message in database().messages:
+        match = _DRIVE_MESSAGE.match(message.name)
+        kind, node = (match[2], int(match[1])) if match else (message.name, None)
+        names = {s.name: s for s in message.signals}
+        crc = names.get("crc")
+        if crc is not None and (crc.start % 8 or crc.length != 8):
+            raise ProtocolError(f"{message.name}.crc must be one whole byte")
+        info = _MessageInfo(
+            kind=kind,
+            node_id=node,
+            message=message,
+            # Only enumerations are closed sets; an unknown parameter id is answered by the
+            # drive with UNKNOWN_PARAMETER, not dropped as a bad frame.
+            choices={s.name: frozenset(int(v) for v in s.choices) for s in message.signals
+                     if s.choices and s.name in _VALUE_TABLES},
+            float_signals=tuple(s.name for s in message.signals if s.is_float),
+            ranges={s.name: _signal_range(s) for s in message.signals},
+            has_counter="counter" in names,
+            crc_byte=None if crc is None else crc.start // 8,
+        )
+        by_kind[(kind, node)] = info
+        by_id[message.frame_id] = info
+    return by_kind, by_id
+
+
+def _signal_range(signal: Signal) -> tuple[float, float]:
+    """Return the physical range a signal can be encoded in (DBC min/max, else its raw span)."""
+    if signal.minimum is not None and signal.maximum is not None:
+        return float(signal.minimum), float(signal.maximum)
+    return -math.inf, math.inf
+
+
+def frame_id(kind: str, node_id: NodeId | None = None) -> int:
+    """Return the CAN ID of a message kind for a node (None for broadcasts).
+
+    Raises
+    ------
+    ProtocolError
+        If the DBC has no such message.
+    """
+    return _info(kind, node_id).message.frame_id
+
+
+def cycle_time(kind: str, node_id: NodeId | None = None) -> Seconds | None:
+    """Return the DBC cycle time (GenMsgCycleTime) of a message, s, or None if event-driven."""
+    ms = _info(kind, node_id).message.cycle_time
+    return ms / 1000.0 if ms else None
+
+
+def value_table(kind: str, signal: str) -> dict[int, str]:
+    """Return a signal's DBC value table (value -> name), the same for every node."""
+    message = _info(kind, drive_nodes()[0] if (kind, None) not in _catalogue()[0] else None)
+    choices: Mapping[Any, Any] = message.message.get_signal_by_name(signal).choices or {}
+    return {int(v): str(name) for v, name in choices.items()}
+
+
+def drive_nodes() -> tuple[NodeId, ...]:
+    """Return the drive node ids the DBC describes, ascending."""
+    return tuple(sorted({n for (_, n) in _catalogue()[0] if n is not None}))
+
+
+def frame_ids(nodes: Iterable[NodeId | None], senders: Iterable[str]) -> frozenset[int]:
+    """Return the IDs of all messages of the given nodes sent by the given DBC senders.
+
+    Parameters
+    ----------
+    nodes : iterable of int or None
+        Node ids; None selects the broadcast messages.
+    senders : iterable of str
+        DBC node names, e.g. ``["HOST"]``.
+    """
+    wanted_nodes, wanted_senders = set(nodes), set(senders)
+    return frozenset(
+        fid for fid, info in _catalogue()[1].items()
+        if info.node_id in wanted_nodes and set(info.message.senders) & wanted_senders
+    )
+
+
+def _info(kind: str, node_id: NodeId | None) -> _MessageInfo:
+    try:
+        return _catalogue()[0][(kind, node_id)]
+    except KeyError:
+        where = "broadcast" if node_id is None else f"node {node_id}"
+        raise ProtocolError(f"the DBC has no {kind} message for {where}") from None
+
+
+def _crc(arbitration_id: int, data: bytes | bytearray, crc_byte: int) -> int:
+    protected = arbitration_id.to_bytes(2, "little") + bytes(data[:crc_byte]) + bytes(
+        data[crc_byte + 1:])
+    return int(Crc8SaeJ1850.calc(protected))
+
+
+class FrameBuilder:
+    """Builds frames of one sender without I/O, keeping its alive counters.
+
+    One builder serves a sender for its whole life, so each message's counter goes up by one
+    per frame built.
+    """
+
+    def __init__(self) -> None:
+        self._counters: dict[int, int] = {}
+
+    def build(self, kind: str, node_id: NodeId | None = None,
+              timestamp: Seconds = 0.0, **signals: float) -> can.Message:
+        """Encode a frame from physical signal values; counter and CRC are filled in.
+
+        Parameters
+        ----------
+        kind : str
+            Message kind, e.g. ``"SETPOINT"``.
+        node_id : int or None
+            Drive node id, None for broadcasts.
+        timestamp : float
+            Time stamp for the frame, s.
+        **signals : float
+            Every signal of the message but ``counter`` and ``crc``.
+
+        Raises
+        ------
+        ProtocolError
+            If a signal is missing, unknown or outside its DBC range.
+        """
+        info = _info(kind, node_id)
+        message = info.message
+        values: dict[str, Any] = dict(signals)
+        _check_values(info, values)
+        if info.has_counter:
+            counter = (self._counters.get(message.frame_id, -1) + 1) % 16
+            values["counter"] = counter
+        if info.crc_byte is not None:
+            values["crc"] = 0
+        # Ranges and names are checked above from the DBC; cantools' own strict check is the
+        # same check at four times the cost, and this runs for every set-point.
+        data = bytearray(message.encode(values, strict=False))
+        if info.has_counter:
+            self._counters[message.frame_id] = values["counter"]
+        if info.crc_byte is not None:
+            data[info.crc_byte] = _crc(message.frame_id, data, info.crc_byte)
+        return can.Message(arbitration_id=message.frame_id, data=data, is_extended_id=False,
+                           timestamp=timestamp)
+
+
+def _check_values(info: _MessageInfo, values: dict[str, Any]) -> None:
+    expected = set(info.ranges) - {"counter", "crc"}
+    if set(values) != expected:
+        missing, unknown = expected - set(values), set(values) - expected
+        raise ProtocolError(f"cannot build {info.message.name}: missing {sorted(missing)}, "
+                            f"unknown {sorted(unknown)}")
+    for name, value in values.items():
+        lo, hi = info.ranges[name]
+        if not lo <= value <= hi:  # also refuses NaN
+            raise ProtocolError(f"cannot build {info.message.name}: {name} = {value} "
+                                f"is outside [{lo:g}, {hi:g}]")
+
+
+class FrameChecker:
+    """Checks and decodes the frames one receiver listens to.
+
+    Frames whose ID is not in ``listen_ids`` are none of this receiver's business and are
+    ignored (``None``). Every other frame is either accepted (:class:`Frame`) or rejected
+    (:class:`Rejection`) for a bad type, DLC, CRC, repeated or stale alive counter,
+    non-finite value or unknown value-table entry. Rejections are counted.
+
+    Parameters
+    ----------
+    listen_ids : iterable of int
+        CAN IDs this receiver acts on.
+    """
+
+    #: A counter this far ahead (mod 16) is taken as frames lost; further is a stale frame.
+    MAX_COUNTER_JUMP = 7
+
+    def __init__(self, listen_ids: Iterable[int]) -> None:
+        self._listen = frozenset(listen_ids)
+        self._last_counter: dict[int, int] = {}
+        self.rejected = 0
+        self.last_reject = RejectReason.NONE
+
+    def resync(self) -> None:
+        """Forget the alive counters, so the next frame of each message is taken as it comes.
+
+        Used after a watchdog expiry or a reset, when the sender may have restarted.
+        """
+        self._last_counter.clear()
+
+    def check(self, msg: can.Message) -> Frame | Rejection | None:
+        """Check one received frame; never raises.
+
+        Returns
+        -------
+        Frame, Rejection or None
+            The decoded frame, the rejection with its reason, or None if not listened to.
+        """
+        fid = msg.arbitration_id
+        if not msg.is_error_frame and (msg.is_extended_id or fid not in self._listen):
+            return None  # another device's traffic on a shared bus
+        info = _catalogue()[1].get(fid)
+        rejection = self._problem(msg, info)
+        if rejection is not None:
+            return self._reject(msg, *rejection)
+        assert info is not None
+        try:
+            decoded = info.message.decode(bytes(msg.data), decode_choices=False, scaling=True)
+        except Exception as exc:  # a hostile payload must never escape as an error
+            return self._reject(msg, RejectReason.UNDECODABLE, str(exc))
+        if not isinstance(decoded, dict):
+            return self._reject(msg, RejectReason.UNDECODABLE, "not a plain message")
+        signals = {k: float(v) if isinstance(v, float) else int(v)  # type: ignore[arg-type]
+                   for k, v in decoded.items()}
+        for name in info.float_signals:
+            if not math.isfinite(signals[name]):
+                return self._reject(msg, RejectReason.NOT_FINITE, f"{name} is {signals[name]}")
+        for name, allowed in info.choices.items():
+            if int(signals[name]) not in allowed:
+                return self._reject(msg, RejectReason.UNKNOWN_CHOICE,
+                                    f"{name} = {int(signals[name])} is not in the value table")
+        if info.has_counter:
+            counter = int(signals["counter"])
+            last = self._last_counter.get(fid)
+            if last is not None:
+                jump = (counter - last) % 16
+                if jump == 0:
+                    return self._reject(msg, RejectReason.REPEATED_COUNTER,
+                                        f"counter {counter} again")
+                if jump > self.MAX_COUNTER_JUMP:
+                    return self._reject(msg, RejectReason.STALE_COUNTER,
+                                        f"counter {counter} after {last}")
+            self._last_counter[fid] = counter
+        return Frame(info.kind, info.node_id, signals, float(msg.timestamp))
+
+    def _problem(self, msg: can.Message,
+                 info: _MessageInfo | None) -> tuple[RejectReason, str] | None:
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
+            return RejectReason.BAD_FRAME_TYPE, "error, remote or FD frame"
+        if info is None:
+            return RejectReason.UNKNOWN_ID, f"ID 0x{msg.arbitration_id:03X} is not in the DBC"
+        expected = info.message.length
+        if msg.dlc != expected or len(msg.data) != expected:
+            return RejectReason.BAD_DLC, f"DLC {msg.dlc}, expected {expected}"
+        if info.crc_byte is not None:
+            crc = _crc(msg.arbitration_id, msg.data, info.crc_byte)
+            if msg.data[info.crc_byte] != crc:
+                return RejectReason.BAD_CRC, (
+                    f"CRC 0x{msg.data[info.crc_byte]:02X}, computed 0x{crc:02X}")
+        return None
+
+    def _reject(self, msg: can.Message, reason: RejectReason, detail: str) -> Rejection:
+        self.rejected += 1
+        self.last_reject = reason
+        return Rejection(msg.arbitration_id, reason, detail, float(msg.timestamp))

@@ -1,0 +1,1 @@
+"""The armreg CAN protocol database (``armreg.dbc``), shipped as package data."""

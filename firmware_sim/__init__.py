@@ -1,0 +1,1 @@
+"""Simulated servo-drive firmware and joint physics for the armreg arm."""

@@ -1,0 +1,400 @@
+"""Firmware of one simulated servo drive: power states, modes, control loop, watchdog, frames.
+
+The firmware is tick-based: :meth:`DriveFirmware.tick` runs one period of the control loop
+from an encoder reading and returns the frames due; :meth:`DriveFirmware.receive` handles a
+frame from the bus and returns any answer. It never sleeps and never touches the physics,
+so the same code runs in virtual time and in real time.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import can
+
+from armreg_embedded import protocol
+from armreg_embedded.protocol import (
+    DriveCommand,
+    DriveMode,
+    FaultCode,
+    Frame,
+    FrameBuilder,
+    FrameChecker,
+    ParamError,
+    ParamOperation,
+    PowerState,
+    Rejection,
+)
+from firmware_sim.parameters import ParameterTable
+from firmware_sim.plant import JointConfig
+
+FIRMWARE_VERSION = (1, 0, 0)
+
+#: A set-point is extrapolated with its velocity for at most this long, s: beyond it the
+#: host has missed set-points and the drive holds rather than runs on.
+SETPOINT_EXTRAPOLATION = 0.01
+
+#: A stopping joint counts as stopped once its mean speed over STOPPED_TIME, s, is below
+#: STOPPED_SPEED, deg/s.
+STOPPED_SPEED = 1.0
+STOPPED_TIME = 0.01
+
+#: A controlled stop that has not stopped the joint by then switches the output off, s.
+STOP_TIMEOUT = 2.0
+
+#: Time constant of the velocity estimate's low-pass filter, s.
+VELOCITY_FILTER = 0.002
+
+#: Power states in which the drive's output stage is active.
+_ACTIVE = frozenset({PowerState.ENABLED, PowerState.QUICK_STOP, PowerState.FAULT_REACTION})
+
+
+@dataclass
+class _SetPoint:
+    position: float = 0.0
+    velocity: float = 0.0
+    voltage: float = 0.0
+    received: float = -math.inf
+
+
+@dataclass
+class _LoopState:
+    """Controller memory: integrator, filtered derivative and last derivative input."""
+
+    integral: float = 0.0
+    derivative: float = 0.0
+    last_derivative_input: float | None = None
+    hold_position: float = 0.0
+
+
+@dataclass
+class _Stop:
+    started: float = 0.0
+    stopped_since: float | None = None
+    anchor: float = 0.0
+    holding: bool = False
+
+
+@dataclass
+class _Schedule:
+    next_feedback: float = 0.0
+    next_status: float = 0.0
+    next_version: float = 0.0
+    pending: list[can.Message] = field(default_factory=list)
+
+
+class DriveFirmware:
+    """One servo drive on the bus, driving one joint.
+
+    Parameters
+    ----------
+    joint : JointConfig
+        The joint this drive moves (node id, supply, encoder, hard limits).
+
+    Attributes
+    ----------
+    state : PowerState
+        Current power state.
+    mode : DriveMode
+        Current operating mode.
+    fault : FaultCode
+        Latched fault, NONE when healthy.
+    output_volts : float
+        Voltage the power stage applies until the next tick, V.
+    """
+
+    def __init__(self, joint: JointConfig) -> None:
+        self.joint = joint
+        self.node_id = joint.node_id
+        self.params = ParameterTable(joint)
+        self.state = PowerState.DISABLED
+        self.mode = DriveMode.POSITION
+        self.fault = FaultCode.NONE
+        self.output_volts = 0.0
+        self.position = 0.0
+        self.velocity = 0.0
+        self.saturated = False
+        self._builder = FrameBuilder()
+        self._checker = FrameChecker(protocol.frame_ids([self.node_id, None], ["HOST"]))
+        self._setpoint = _SetPoint()
+        self._loop = _LoopState()
+        self._stop = _Stop()
+        self._schedule = _Schedule()
+        self._last_host_frame: float | None = None
+        self._last_tick: float | None = None
+        self._status_period = protocol.cycle_time("STATUS", self.node_id) or 0.05
+        self._version_period = protocol.cycle_time("VERSION", self.node_id) or 1.0
+
+    # -- timing -----------------------------------------------------------------------------
+
+    @property
+    def loop_period(self) -> float:
+        """Control loop period, s."""
+        return 1.0 / self.params["loop_rate"]
+
+    @property
+    def rejected_frames(self) -> int:
+        """Host frames rejected since power-up."""
+        return self._checker.rejected
+
+    # -- frames in --------------------------------------------------------------------------
+
+    def receive(self, msg: can.Message, now: float) -> list[can.Message]:
+        """Handle one frame from the bus; return the frames that answer it.
+
+        Frames not addressed to this drive are ignored; bad ones are rejected and counted
+        and change nothing, not even the watchdog.
+        """
+        result = self._checker.check(msg)
+        if result is None:
+            return []
+        if isinstance(result, Rejection):
+            self.params.values["rejected_frames"] = float(self._checker.rejected)
+            return []
+        self._last_host_frame = now
+        handler = _HANDLERS.get(result.kind)
+        return handler(self, result, now) if handler else []
+
+    def _on_estop(self, frame: Frame, now: float) -> list[can.Message]:
+        self._enter_fault_reaction(FaultCode.ESTOP, now)
+        return []
+
+    def _on_heartbeat(self, frame: Frame, now: float) -> list[can.Message]:
+        return []
+
+    def _on_setpoint(self, frame: Frame, now: float) -> list[can.Message]:
+        s = frame.signals
+        self._setpoint = _SetPoint(s["position"], s["velocity"], s["voltage"], now)
+        return []
+
+    def _on_command(self, frame: Frame, now: float) -> list[can.Message]:
+        command = DriveCommand(int(frame.signals["command"]))
+        mode = DriveMode(int(frame.signals["mode"]))
+        if command is DriveCommand.REPORT_VERSION:
+            return [self._version_frame(now)]
+        target = _COMMAND_TABLE.get((self.state, command))
+        if target is not None:
+            self._change_state(target, now)
+        if mode is not DriveMode.NONE and mode is not self.mode:
+            self.mode = mode
+            self._reset_loop()
+        return []
+
+    def _on_param_request(self, frame: Frame, now: float) -> list[can.Message]:
+        param_id = int(frame.signals["param_id"])
+        operation = ParamOperation(int(frame.signals["operation"]))
+        name = _PARAM_NAMES.get(param_id)
+        error = ParamError.UNKNOWN_PARAMETER if name is None else ParamError.OK
+        if name is not None and operation is ParamOperation.WRITE:
+            error = self.params.write(name, float(frame.signals["value"]), self.state)
+        value = self.params.values.get(name, 0.0) if name is not None else 0.0
+        return [self._builder.build("PARAM_RESPONSE", self.node_id, now, param_id=param_id,
+                                    operation=operation, value=value, error=error)]
+
+    # -- state machine ----------------------------------------------------------------------
+
+    def _change_state(self, target: PowerState, now: float) -> None:
+        if target is PowerState.ENABLED:
+            self._reset_loop()
+        if target is PowerState.QUICK_STOP:
+            self._stop = _Stop(started=now)
+        if target is PowerState.DISABLED and self.state is PowerState.FAULT:
+            self.fault = FaultCode.NONE
+            self._checker.resync()
+        self.state = target
+
+    def _enter_fault_reaction(self, fault: FaultCode, now: float) -> None:
+        if self.state in (PowerState.FAULT_REACTION, PowerState.FAULT):
+            return
+        self.fault = fault
+        self._stop = _Stop(started=now)
+        self.state = PowerState.FAULT_REACTION
+
+    def _reset_loop(self) -> None:
+        """Start the loop bumplessly: hold where the joint is, integrator and derivative clear."""
+        self._loop = _LoopState(hold_position=self.position)
+        self._setpoint = _SetPoint(position=self.position)
+
+    # -- control loop -----------------------------------------------------------------------
+
+    def tick(self, now: float, encoder_counts: int) -> list[can.Message]:
+        """Run one control period from an encoder reading; return the frames now due.
+
+        Parameters
+        ----------
+        now : float
+            Time of this tick, s.
+        encoder_counts : int
+            Encoder reading, counts (``counts_per_rev`` per output turn).
+        """
+        self._measure(now, encoder_counts)
+        self._supervise(now)
+        self.output_volts = self._control(now)
+        return self._due_frames(now)
+
+    def _measure(self, now: float, encoder_counts: int) -> None:
+        position = encoder_counts * 360.0 / self.params["counts_per_rev"]
+        if self._last_tick is not None and now > self._last_tick:
+            dt = now - self._last_tick
+            raw = (position - self.position) / dt
+            alpha = dt / (VELOCITY_FILTER + dt)
+            self.velocity += alpha * (raw - self.velocity)
+        else:
+            self._loop.hold_position = position
+            self._setpoint.position = position
+        self.position = position
+        self._last_tick = now
+
+    def _supervise(self, now: float) -> None:
+        watchdog = self.params["watchdog_timeout"]
+        if self._last_host_frame is not None and now - self._last_host_frame > watchdog:
+            self._last_host_frame = None  # one expiry, one fault
+            self._checker.resync()
+            if self.state is PowerState.FAULT:
+                return
+            self._enter_fault_reaction(FaultCode.WATCHDOG, now)
+        if self.state is not PowerState.ENABLED:
+            return
+        if abs(self.velocity) > self.params["velocity_limit"]:
+            self._enter_fault_reaction(FaultCode.VELOCITY_LIMIT, now)
+        elif self.mode is not DriveMode.FREE and self._beyond_soft_limits():
+            self._enter_fault_reaction(FaultCode.POSITION_LIMIT, now)
+
+    def _beyond_soft_limits(self) -> bool:
+        # Outside the soft window and still moving out; a joint at rest on a limit, or one
+        # coming back inside, is left alone.
+        moving = self.velocity if abs(self.velocity) >= STOPPED_SPEED else 0.0
+        return ((self.position < self.params["position_min"] and moving < 0)
+                or (self.position > self.params["position_max"] and moving > 0))
+
+    def _control(self, now: float) -> float:
+        if self.state not in _ACTIVE:
+            return 0.0
+        limit = self.params["voltage_limit"]
+        if self.state is PowerState.ENABLED:
+            if self.mode is DriveMode.FREE:
+                return 0.0
+            if self.mode is DriveMode.VOLTAGE:
+                return _clip(self._setpoint.voltage, limit)
+            return self._position_loop(self._reference(now), self._setpoint.voltage, limit)
+        return self._stopping(now, limit)
+
+    def _reference(self, now: float) -> float:
+        sp = self._setpoint
+        ahead = min(max(now - sp.received, 0.0), SETPOINT_EXTRAPOLATION)
+        reference = sp.position + sp.velocity * ahead
+        return min(max(reference, self.params["position_min"]), self.params["position_max"])
+
+    def _position_loop(self, reference: float, feedforward: float, limit: float) -> float:
+        """PID with set-point weights, filtered derivative and clamping anti-windup.
+
+        u = kp (beta r - y) + I + D + u_ff, D the backward-Euler filtered derivative of
+        (gamma r - y), I integrated by forward Euler only while it does not deepen saturation.
+        """
+        p = self.params
+        period = self.loop_period
+        error = reference - self.position
+        derivative_input = p["setpoint_weight_d"] * reference - self.position
+        loop = self._loop
+        if loop.last_derivative_input is not None:
+            tf = p["derivative_filter"]
+            alpha = tf / (tf + period)
+            loop.derivative = alpha * loop.derivative + p["kd"] / (tf + period) * (
+                derivative_input - loop.last_derivative_input)
+        loop.last_derivative_input = derivative_input
+        unsaturated = (p["kp"] * (p["setpoint_weight_p"] * reference - self.position)
+                       + loop.integral + loop.derivative + feedforward)
+        output = _clip(unsaturated, limit)
+        self.saturated = output != unsaturated
+        if not (self.saturated and error * unsaturated > 0):
+            loop.integral += p["ki"] * period * error
+        return output
+
+    def _stopping(self, now: float, limit: float) -> float:
+        """Stop under control: brake on velocity, then hold (quick stop) or switch off (fault)."""
+        stop = self._stop
+        # Standstill from the encoder itself: over the window the joint moved no more than
+        # STOPPED_SPEED allows plus one count. A differentiated velocity is too noisy for it.
+        quantum = 360.0 / self.params["counts_per_rev"]
+        if (stop.stopped_since is None
+                or abs(self.position - stop.anchor) > STOPPED_SPEED * STOPPED_TIME + quantum):
+            stop.stopped_since, stop.anchor = now, self.position
+        stopped = now - stop.stopped_since >= STOPPED_TIME
+        if self.state is PowerState.FAULT_REACTION:
+            if stopped or now - stop.started > STOP_TIMEOUT:
+                self.state = PowerState.FAULT
+                return 0.0
+        elif stopped or stop.holding:
+            if not stop.holding:
+                stop.holding = True
+                self._loop = _LoopState(hold_position=self.position)
+            return self._position_loop(self._loop.hold_position, 0.0, limit)
+        self.saturated = False
+        if abs(self.velocity) < STOPPED_SPEED:
+            # Near standstill the estimate is mostly encoder quantisation: braking on it would
+            # push the joint back and forth. Friction holds it.
+            return 0.0
+        return _clip(-self.params["stop_gain"] * self.velocity, limit)
+
+    # -- frames out -------------------------------------------------------------------------
+
+    def _due_frames(self, now: float) -> list[can.Message]:
+        schedule = self._schedule
+        frames, schedule.pending = schedule.pending, []
+        if now >= schedule.next_feedback:
+            schedule.next_feedback = now + self.params["feedback_period"] - 1e-9
+            frames.append(self._builder.build(
+                "FEEDBACK", self.node_id, now, position=self.position,
+                velocity=_clip(self.velocity, 655.0), voltage=self.output_volts,
+                saturated=int(self.saturated), at_limit=int(self._at_hard_limit())))
+        if now >= schedule.next_status:
+            schedule.next_status = now + self._status_period - 1e-9
+            frames.append(self._builder.build(
+                "STATUS", self.node_id, now, power_state=self.state, mode=self.mode,
+                fault_code=self.fault, rejected_frames=self._checker.rejected % 65536,
+                last_reject=self._checker.last_reject))
+        if now >= schedule.next_version:
+            schedule.next_version = now + self._version_period - 1e-9
+            frames.append(self._version_frame(now))
+        return frames
+
+    def _version_frame(self, now: float) -> can.Message:
+        major, minor, patch = FIRMWARE_VERSION
+        return self._builder.build(
+            "VERSION", self.node_id, now, fw_major=major, fw_minor=minor, fw_patch=patch,
+            protocol_version=protocol.protocol_version(), dbc_hash=protocol.dbc_hash32())
+
+    def _at_hard_limit(self) -> bool:
+        quantum = 360.0 / self.params["counts_per_rev"]
+        return (self.position <= self.joint.min_deg + quantum
+                or self.position >= self.joint.max_deg - quantum)
+
+
+def _clip(value: float, limit: float) -> float:
+    return min(max(value, -limit), limit)
+
+
+_HANDLERS = {
+    "ESTOP": DriveFirmware._on_estop,
+    "HOST_HEARTBEAT": DriveFirmware._on_heartbeat,
+    "SETPOINT": DriveFirmware._on_setpoint,
+    "COMMAND": DriveFirmware._on_command,
+    "PARAM_REQUEST": DriveFirmware._on_param_request,
+}
+
+#: Power-state transitions on host commands: (state, command) -> new state. Anything not in
+#: the table is ignored, as a CiA 402 drive ignores a command that does not apply.
+_COMMAND_TABLE: dict[tuple[PowerState, DriveCommand], PowerState] = {
+    (PowerState.DISABLED, DriveCommand.SHUTDOWN): PowerState.READY,
+    (PowerState.READY, DriveCommand.ENABLE): PowerState.ENABLED,
+    (PowerState.READY, DriveCommand.DISABLE): PowerState.DISABLED,
+    (PowerState.ENABLED, DriveCommand.SHUTDOWN): PowerState.READY,
+    (PowerState.ENABLED, DriveCommand.DISABLE): PowerState.DISABLED,
+    (PowerState.ENABLED, DriveCommand.QUICK_STOP): PowerState.QUICK_STOP,
+    (PowerState.QUICK_STOP, DriveCommand.ENABLE): PowerState.ENABLED,
+    (PowerState.QUICK_STOP, DriveCommand.DISABLE): PowerState.DISABLED,
+    (PowerState.FAULT, DriveCommand.FAULT_RESET): PowerState.DISABLED,
+}
+
+_PARAM_NAMES = protocol.value_table("PARAM_REQUEST", "param_id")

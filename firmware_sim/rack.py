@@ -1,0 +1,92 @@
+"""The simulated drives and their joints, each drive ticking at its own loop rate.
+
+The rack is what the embedded simulator and the real-time process both run: frames in
+through :meth:`DriveRack.handle`, control periods through :meth:`DriveRack.tick_due`, the
+frames the drives send back out. The physics advances one drive period at a time with the
+drive's output held, so the drives see the joints exactly as an encoder would.
+"""
+
+from __future__ import annotations
+
+import can
+
+from armreg_embedded.protocol import DriveMode, PowerState
+from firmware_sim.drive import DriveFirmware
+from firmware_sim.hand import Hand, HandRoute
+from firmware_sim.plant import JointConfig, JointPhysics, PlantConfig
+
+#: Where a joint rests at power-up without a hand route: at 0 deg, but at least this far, deg,
+#: from its hard stops.
+HOME_CLEARANCE = 10.0
+
+
+def home_angle(joint: JointConfig) -> float:
+    """Return the angle a joint rests at on power-up, deg."""
+    return min(max(0.0, joint.min_deg + HOME_CLEARANCE), joint.max_deg - HOME_CLEARANCE)
+
+
+class DriveRack:
+    """Drives and joints of the simulated arm, with the operator's hand.
+
+    Parameters
+    ----------
+    plant : PlantConfig
+        The joints (and hand coupling) to simulate.
+    hand_route : HandRoute or None
+        Route the operator's hand follows during lead-through; the joints rest at its start.
+    """
+
+    def __init__(self, plant: PlantConfig, hand_route: HandRoute | None = None) -> None:
+        self.plant = plant
+        start = hand_route.position(0.0) if hand_route is not None else None
+        self.joints = [
+            JointPhysics(j, home_angle(j) if start is None else
+                         min(max(start[i], j.min_deg), j.max_deg))
+            for i, j in enumerate(plant.joints)
+        ]
+        self.drives = [DriveFirmware(j) for j in plant.joints]
+        self.hand = Hand(hand_route, plant.hand) if hand_route is not None else None
+        self.hand_started: float | None = None
+        self._next_tick = [0.0 for _ in self.drives]
+
+    @property
+    def next_tick(self) -> float:
+        """Time of the next drive tick, s."""
+        return min(self._next_tick)
+
+    def handle(self, msg: can.Message, now: float) -> list[can.Message]:
+        """Give a bus frame to every drive; return their answers."""
+        answers: list[can.Message] = []
+        for drive in self.drives:
+            answers.extend(drive.receive(msg, now))
+        return answers
+
+    def start_hand(self, now: float) -> None:
+        """Let the hand grip the arm and start along its route now."""
+        if self.hand is not None and self.hand_started is None:
+            self.hand_started = now
+
+    def tick_due(self, now: float) -> list[can.Message]:
+        """Run every drive tick due by ``now`` and the physics after it; return frames sent.
+
+        Each drive ticks on its own schedule; a tick reads the encoder, sets the output, and
+        the joint then moves for one period under that output and the hand's push.
+        """
+        frames: list[can.Message] = []
+        for i, drive in enumerate(self.drives):
+            while self._next_tick[i] <= now:
+                t = self._next_tick[i]
+                joint = self.joints[i]
+                frames.extend(drive.tick(t, joint.encoder_counts))
+                if drive.state is PowerState.ENABLED and drive.mode is DriveMode.FREE:
+                    self.start_hand(t)
+                period = drive.loop_period
+                joint.step(drive.output_volts, period, self._push(i, t, joint))
+                self._next_tick[i] = t + period
+        return frames
+
+    def _push(self, index: int, t: float, joint: JointPhysics) -> float:
+        if self.hand is None or self.hand_started is None:
+            return 0.0
+        return self.hand.push_volts(t - self.hand_started, index, joint.angle_deg,
+                                    joint.velocity_dps)

@@ -1,0 +1,87 @@
+"""The drive rack in real time on any python-can bus, with an optional ground-truth log."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import can
+
+from armreg_embedded.mcap_log import McapLog
+from firmware_sim.rack import DriveRack
+
+#: Ground truth is logged at this period, s.
+TRUTH_PERIOD = 0.01
+
+TRUTH_TOPIC = "/sim/truth"
+TRUTH_SCHEMA: dict[str, Any] = {
+    "title": "armreg.SimTruth",
+    "description": "What the simulator knows and the host can only estimate: true joint "
+                   "angles, velocities, applied voltages and drive states.",
+    "type": "object",
+    "properties": {
+        "joints": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "properties": {
+                    "node_id": {"type": "integer"},
+                    "angle_deg": {"type": "number"},
+                    "velocity_dps": {"type": "number"},
+                    "applied_volts": {"type": "number"},
+                    "power_state": {"type": "string"},
+                    "mode": {"type": "string"},
+                    "fault": {"type": "string"},
+                    "rejected_frames": {"type": "integer"},
+                },
+                "required": ["node_id", "angle_deg", "velocity_dps", "applied_volts",
+                             "power_state", "mode", "fault", "rejected_frames"],
+            },
+        },
+    },
+    "required": ["joints"],
+}
+
+
+def truth_message(rack: DriveRack) -> dict[str, Any]:
+    """Return the ground truth of every joint as one ``armreg.SimTruth`` message."""
+    return {"joints": [
+        {"node_id": drive.node_id, "angle_deg": joint.angle_deg,
+         "velocity_dps": joint.velocity_dps, "applied_volts": joint.applied_volts,
+         "power_state": drive.state.name, "mode": drive.mode.name, "fault": drive.fault.name,
+         "rejected_frames": drive.rejected_frames}
+        for drive, joint in zip(rack.drives, rack.joints, strict=True)
+    ]}
+
+
+def run_realtime(rack: DriveRack, bus: can.BusABC, duration: float | None = None,
+                 truth_log: Path | None = None,
+                 keep_running: Callable[[], bool] = lambda: True) -> None:
+    """Serve the bus in real time until ``duration`` s have passed or ``keep_running`` is false.
+
+    Frames are handled as they arrive; drive ticks run on schedule, catching up if the
+    process was held up. Waiting happens only in ``bus.recv``, never in control code.
+    """
+    log = McapLog(truth_log) if truth_log is not None else None
+    start = time.monotonic()
+    next_truth = 0.0
+    try:
+        while keep_running():
+            now = time.monotonic() - start
+            if duration is not None and now >= duration:
+                break
+            msg = bus.recv(timeout=max(0.0, rack.next_tick - now))
+            now = time.monotonic() - start
+            if msg is not None:
+                for answer in rack.handle(msg, now):
+                    bus.send(answer)
+            for frame in rack.tick_due(now):
+                bus.send(frame)
+            if log is not None and now >= next_truth:
+                log.write(TRUTH_TOPIC, TRUTH_SCHEMA, now, truth_message(rack))
+                next_truth = now + TRUTH_PERIOD
+    finally:
+        if log is not None:
+            log.close()

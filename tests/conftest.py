@@ -1,0 +1,88 @@
+"""Shared test fixtures: a bare host that talks to the embedded simulator frame by frame."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+
+import can
+import pytest
+
+from armreg_embedded import protocol
+from armreg_embedded.protocol import DriveCommand, DriveMode, Frame, FrameBuilder, FrameChecker
+from firmware_sim.embedded import EmbeddedSimulator
+from firmware_sim.hand import HandRoute
+from firmware_sim.plant import PlantConfig, load_plant
+
+
+@dataclass
+class BareHost:
+    """A host with no supervisor: sends frames by hand, records every frame it gets."""
+
+    sim: EmbeddedSimulator
+    builder: FrameBuilder = field(default_factory=FrameBuilder)
+    frames: list[Frame] = field(default_factory=list)
+    heartbeat: bool = True
+
+    def __post_init__(self) -> None:
+        nodes = protocol.drive_nodes()
+        self.checker = FrameChecker(protocol.frame_ids(nodes, [f"DRIVE{n}" for n in nodes]))
+        self._next_heartbeat = 0.0
+
+    def send(self, kind: str, node: int | None = None, **signals: float) -> can.Message:
+        msg = self.builder.build(kind, node, self.sim.now, **signals)
+        self.sim.host_bus.send(msg)
+        return msg
+
+    def send_raw(self, msg: can.Message) -> None:
+        self.sim.host_bus.send(msg)
+
+    def command(self, node: int, command: DriveCommand, mode: DriveMode = DriveMode.NONE) -> None:
+        self.send("COMMAND", node, command=command, mode=mode)
+
+    def write_param(self, node: int, name: str, value: float) -> None:
+        ids = {v: k for k, v in protocol.value_table("PARAM_REQUEST", "param_id").items()}
+        self.send("PARAM_REQUEST", node, param_id=ids[name], operation=2, value=value)
+
+    def run(self, seconds: float, period: float = 0.002,
+            each: Callable[[BareHost], None] | None = None) -> None:
+        """Advance the arm, keeping the heartbeat alive and calling ``each`` every period."""
+        end = self.sim.now + seconds
+        while self.sim.now < end - 1e-12:
+            if self.heartbeat and self.sim.now >= self._next_heartbeat:
+                self.send("HOST_HEARTBEAT", host_state=0)
+                self._next_heartbeat = self.sim.now + 0.05
+            if each is not None:
+                each(self)
+            self.sim.advance_to(min(self.sim.now + period, end))
+            while (msg := self.sim.host_bus.recv(0.0)) is not None:
+                result = self.checker.check(msg)
+                if isinstance(result, Frame):
+                    self.frames.append(result)
+
+    def last(self, kind: str, node: int) -> Frame:
+        return next(f for f in reversed(self.frames) if f.kind == kind and f.node_id == node)
+
+    def series(self, kind: str, node: int, signal: str) -> tuple[list[float], list[float]]:
+        picked = [f for f in self.frames if f.kind == kind and f.node_id == node]
+        return [f.timestamp for f in picked], [f.signals[signal] for f in picked]
+
+
+@pytest.fixture
+def default_plant() -> PlantConfig:
+    return load_plant()
+
+
+@pytest.fixture
+def make_host(default_plant: PlantConfig) -> Iterator[Callable[..., BareHost]]:
+    made: list[EmbeddedSimulator] = []
+
+    def make(plant: PlantConfig | None = None, hand: HandRoute | None = None) -> BareHost:
+        made.append(EmbeddedSimulator(plant or default_plant, hand))
+        host = BareHost(made[-1])
+        host.run(0.02)  # drives boot, send their version
+        return host
+
+    yield make
+    for sim in made:
+        sim.shutdown()

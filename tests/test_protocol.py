@@ -1,0 +1,163 @@
+"""The codec: every DBC message round-trips; hostile frames are rejected with their reason."""
+
+from __future__ import annotations
+
+import math
+import random
+import struct
+
+import can
+import pytest
+
+from armreg_embedded import protocol
+from armreg_embedded.protocol import (
+    Frame,
+    FrameBuilder,
+    FrameChecker,
+    ProtocolError,
+    Rejection,
+    RejectReason,
+)
+
+ALL_IDS = frozenset(m.frame_id for m in protocol.database().messages)
+
+
+def _random_values(message_name: str, rng: random.Random) -> dict[str, float]:
+    message = protocol.database().get_message_by_name(message_name)
+    values: dict[str, float] = {}
+    for signal in message.signals:
+        if signal.name in ("counter", "crc"):
+            continue
+        if signal.choices and signal.name != "param_id":
+            values[signal.name] = rng.choice([int(v) for v in signal.choices])
+        elif signal.is_float:
+            values[signal.name] = struct.unpack("<f", struct.pack("<f", rng.uniform(-1e6, 1e6)))[0]
+        else:
+            lo, hi = signal.minimum, signal.maximum
+            raw = rng.randint(round((lo - signal.offset) / signal.scale),
+                              round((hi - signal.offset) / signal.scale))
+            values[signal.name] = raw * signal.scale + signal.offset
+    return values
+
+
+def _kind_node(name: str) -> tuple[str, int | None]:
+    if name.startswith("DRIVE"):
+        head, kind = name.split("_", 1)
+        return kind, int(head[5:])
+    return name, None
+
+
+@pytest.mark.parametrize("name", [m.name for m in protocol.database().messages])
+def test_every_message_round_trips(name: str) -> None:
+    rng = random.Random(name)
+    kind, node = _kind_node(name)
+    builder, checker = FrameBuilder(), FrameChecker(ALL_IDS)
+    for _ in range(20):
+        values = _random_values(name, rng)
+        result = checker.check(builder.build(kind, node, **values))
+        assert isinstance(result, Frame), result
+        assert (result.kind, result.node_id) == (kind, node)
+        message = protocol.database().get_message_by_name(name)
+        for signal in message.signals:
+            if signal.name in values:
+                assert result.signals[signal.name] == pytest.approx(
+                    values[signal.name], abs=signal.scale / 2, rel=1e-7)
+
+
+def test_counter_advances_and_crc_covers_the_id() -> None:
+    builder = FrameBuilder()
+    frames = [builder.build("HOST_HEARTBEAT", host_state=0) for _ in range(17)]
+    counters = [int(protocol.database().decode_message(f.arbitration_id, f.data)["counter"])
+                for f in frames]
+    assert counters == [i % 16 for i in range(17)]
+    # The same payload under another drive's ID must fail the CRC: it protects the address.
+    setpoint = FrameBuilder().build("SETPOINT", 1, position=1.0, velocity=0.0, voltage=0.0)
+    moved = can.Message(arbitration_id=protocol.frame_id("SETPOINT", 2), data=setpoint.data,
+                        is_extended_id=False)
+    result = FrameChecker(ALL_IDS).check(moved)
+    assert isinstance(result, Rejection) and result.reason is RejectReason.BAD_CRC
+
+
+def _setpoint(builder: FrameBuilder, position: float = 1.0) -> can.Message:
+    return builder.build("SETPOINT", 1, position=position, velocity=0.0, voltage=0.0)
+
+
+def test_hostile_frames_are_rejected_with_their_reason() -> None:
+    builder, checker = FrameBuilder(), FrameChecker(ALL_IDS)
+    good = _setpoint(builder)
+    assert isinstance(checker.check(good), Frame)
+
+    def reason(msg: can.Message) -> RejectReason:
+        result = checker.check(msg)
+        assert isinstance(result, Rejection), result
+        return result.reason
+
+    assert reason(good) is RejectReason.REPEATED_COUNTER
+    corrupt = _setpoint(builder)
+    corrupt.data[0] ^= 0x01
+    assert reason(corrupt) is RejectReason.BAD_CRC
+    short = _setpoint(builder)
+    assert reason(can.Message(arbitration_id=short.arbitration_id, data=short.data[:7],
+                              is_extended_id=False)) is RejectReason.BAD_DLC
+    # Eight frames later the first one is stale, not new.
+    old = _setpoint(builder)
+    for _ in range(8):
+        assert isinstance(checker.check(_setpoint(builder)), Frame)
+    assert reason(old) is RejectReason.STALE_COUNTER
+    # A NaN sealed with a valid CRC: only the value check can catch it.
+    nan = builder.build("PARAM_REQUEST", 1, param_id=1, operation=2, value=0.0)
+    nan.data[2:6] = struct.pack("<f", math.nan)
+    nan.data[7] = protocol._crc(nan.arbitration_id, nan.data, 7)
+    assert reason(nan) is RejectReason.NOT_FINITE
+    remote = can.Message(arbitration_id=good.arbitration_id, is_remote_frame=True, dlc=8,
+                         is_extended_id=False)
+    assert reason(remote) is RejectReason.BAD_FRAME_TYPE
+    assert checker.rejected == 6
+    assert checker.last_reject is RejectReason.BAD_FRAME_TYPE
+
+
+def test_unknown_command_value_is_rejected() -> None:
+    builder = FrameBuilder()
+    msg = builder.build("COMMAND", 1, command=0, mode=0)
+    msg.data[0] = 0x77
+    msg.data[7] = protocol._crc(msg.arbitration_id, msg.data, 7)
+    result = FrameChecker(ALL_IDS).check(msg)
+    assert isinstance(result, Rejection) and result.reason is RejectReason.UNKNOWN_CHOICE
+
+
+def test_random_garbage_never_raises() -> None:
+    rng = random.Random(7)
+    checker = FrameChecker(ALL_IDS)
+    ids = sorted(ALL_IDS) + [0x7FF, 0x123]
+    for _ in range(3000):
+        dlc = rng.randint(0, 8)
+        msg = can.Message(arbitration_id=rng.choice(ids), is_extended_id=False,
+                          data=bytes(rng.getrandbits(8) for _ in range(dlc)))
+        result = checker.check(msg)
+        assert result is None or isinstance(result, Frame | Rejection)
+
+
+def test_other_traffic_is_ignored_not_counted() -> None:
+    checker = FrameChecker(protocol.frame_ids([1, None], ["HOST"]))
+    other = FrameBuilder().build("SETPOINT", 2, position=0.0, velocity=0.0, voltage=0.0)
+    assert checker.check(other) is None
+    assert checker.check(can.Message(arbitration_id=0x181, is_extended_id=True, data=b"")) is None
+    assert checker.rejected == 0
+
+
+def test_build_refuses_values_outside_the_dbc() -> None:
+    builder = FrameBuilder()
+    with pytest.raises(ProtocolError, match="position"):
+        builder.build("SETPOINT", 1, position=1e5, velocity=0.0, voltage=0.0)
+    with pytest.raises(ProtocolError, match="missing"):
+        builder.build("SETPOINT", 1, position=0.0)
+    with pytest.raises(ProtocolError, match="voltage"):
+        builder.build("SETPOINT", 1, position=0.0, velocity=0.0, voltage=math.nan)
+    with pytest.raises(ProtocolError, match="no SETPOINT message for node 9"):
+        builder.build("SETPOINT", 9, position=0.0, velocity=0.0, voltage=0.0)
+
+
+def test_frame_bits_worst_case() -> None:
+    # 8-byte base frame: 47 fixed + 64 data + floor((34 + 64 - 1) / 4) = 24 stuff bits.
+    assert protocol.frame_bits(8) == 135
+    assert protocol.frame_bits(0) == 55
