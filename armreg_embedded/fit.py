@@ -310,14 +310,14 @@ def _crossing_time(t: FloatArray, y: FloatArray, level: float) -> float:
 
 def _overdamped_crossing(zeta: float, level: float) -> float:
     """Normalised time wn·t at which an overdamped second-order unit step reaches level."""
-    root = math.sqrt(zeta * zeta - 1.0)
-    slow, fast = zeta - root, zeta + root
+    fast = zeta + math.sqrt(zeta * zeta - 1.0)
+    slow = 1.0 / fast  # the poles' product is wn² = 1; avoids cancellation at large zeta
 
     def rest(tau: float) -> float:
         return 1.0 - (fast * math.exp(-slow * tau) - slow * math.exp(-fast * tau)) / (fast - slow)
 
     # The slow mode alone bounds the response from below, which bounds the crossing.
-    upper = math.log(fast / ((fast - slow) * (1.0 - level))) / slow
+    upper = 1.01 * math.log(fast / ((fast - slow) * (1.0 - level))) / slow
     return float(brentq(lambda tau: rest(tau) - level, 0.0, upper))
 
 
@@ -342,9 +342,10 @@ def formula_estimate(step: StepResponse) -> FormulaEstimate:
     overshoot, zeta = -ln(POT)/sqrt(pi² + ln² POT), and wn from the 2 % settling time,
     wn = 4/(zeta ts). The paper's responses do not overshoot (zeta ≈ 2-3.5), so overshoot carries
     no information; then zeta is found from the ratio t10/t90 of the 10 % and 90 % crossing
-    times of an overdamped second-order step and wn = (wn t90)(zeta)/t90. That ratio runs from
-    0.137 (zeta = 1) to 0.046 (zeta → ∞); the ratio of rise time to settling time, the more
-    obvious pair, only spans 1.73-1.78 over the same range and cannot resolve zeta.
+    times of an overdamped second-order step and wn = (wn t90)(zeta)/t90. That ratio falls
+    monotonically from 0.137 (zeta = 1) to 0.046 (zeta → ∞); the ratio of the 2 % settling time
+    to the 10-90 % rise time, the more obvious pair, stays within 1.73-1.82 for every
+    zeta >= 1, and not even monotonically, so it cannot resolve zeta.
 
     The final value is the mean of the last 10 % of the record when it has settled there
     (moved less than the 2 % band), else the set-point.
@@ -373,7 +374,9 @@ def formula_estimate(step: StepResponse) -> FormulaEstimate:
         gain, a = wn * wn / step.p_gain, 2.0 * zeta * wn
         return FormulaEstimate(step.step_deg, zeta, wn, gain, a, coulomb, method, note + text)
 
-    if overshoot > step.quantum_deg:
+    # It overshoots if it rises above where it ends by more than one count (the last count may
+    # dither); a response still creeping up must not read as an overshoot of its tail mean.
+    if float(y.max()) - float(y[-1]) > 1.5 * step.quantum_deg:
         outside = np.nonzero(np.abs(y - final) > SETTLING_BAND * final)[0]
         if outside.size == 0 or outside[-1] + 1 >= y.size:
             return result(math.nan, math.nan, "unavailable", "overshoot, but never settles in band")

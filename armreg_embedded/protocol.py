@@ -15,6 +15,7 @@ import functools
 import hashlib
 import math
 import re
+import struct
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from enum import IntEnum
@@ -166,10 +167,66 @@ class Rejection:
 
 
 @dataclass(frozen=True)
+class _Field:
+    """Where one signal sits in the frame, compiled from the DBC (little-endian layouts)."""
+
+    signal: Signal
+    name: str
+    start: int
+    mask: int
+    sign_bit: int  # 0 for unsigned integers and floats
+
+    def raw(self, value: float) -> int:
+        if self.signal.is_float:
+            return int(struct.unpack("<I", struct.pack("<f", value))[0])
+        return int(self.signal.conversion.numeric_scaled_to_raw(value)) & self.mask
+
+    def value(self, payload: int) -> float:
+        bits = (payload >> self.start) & self.mask
+        if self.signal.is_float:
+            return float(struct.unpack("<f", struct.pack("<I", bits))[0])
+        if bits & self.sign_bit:
+            bits -= self.mask + 1
+        return self.signal.conversion.raw_to_scaled(bits, decode_choices=False)  # type: ignore[return-value]
+
+
+class _Layout:
+    """A frame codec compiled from the DBC at start-up: shifts and masks, no per-frame parsing.
+
+    cantools stays the reference (tests compare the two on every message); this layout is
+    only used for messages whose signals are all little-endian integers or 32-bit floats.
+    """
+
+    def __init__(self, message: Message) -> None:
+        self.length = message.length
+        self.fields = tuple(
+            _Field(s, s.name, s.start, (1 << s.length) - 1,
+                   (1 << (s.length - 1)) if s.is_signed and not s.is_float else 0)
+            for s in message.signals)
+
+    @staticmethod
+    def compiles(message: Message) -> bool:
+        return not message.is_multiplexed() and all(
+            s.byte_order == "little_endian" and (not s.is_float or s.length == 32)
+            for s in message.signals)
+
+    def encode(self, values: dict[str, Any]) -> bytearray:
+        payload = 0
+        for f in self.fields:
+            payload |= f.raw(values[f.name]) << f.start
+        return bytearray(payload.to_bytes(self.length, "little"))
+
+    def decode(self, data: bytes | bytearray) -> dict[str, float]:
+        payload = int.from_bytes(data, "little")
+        return {f.name: f.value(payload) for f in self.fields}
+
+
+@dataclass(frozen=True)
 class _MessageInfo:
     kind: str
     node_id: NodeId | None
     message: Message
+    layout: _Layout | None
     choices: dict[str, frozenset[int]]
     float_signals: tuple[str, ...]
     ranges: dict[str, tuple[float, float]]
@@ -269,6 +326,7 @@ def _catalogue() -> tuple[dict[tuple[str, NodeId | None], _MessageInfo], dict[in
             kind=kind,
             node_id=node,
             message=message,
+            layout=_Layout(message) if _Layout.compiles(message) else None,
             # Only enumerations are closed sets; an unknown parameter id is answered by the
             # drive with UNKNOWN_PARAMETER, not dropped as a bad frame.
             choices={s.name: frozenset(int(v) for v in s.choices) for s in message.signals
@@ -391,7 +449,8 @@ class FrameBuilder:
             values["crc"] = 0
         # Ranges and names are checked above from the DBC; cantools' own strict check is the
         # same check at four times the cost, and this runs for every set-point.
-        data = bytearray(message.encode(values, strict=False))
+        data = (info.layout.encode(values) if info.layout is not None
+                else bytearray(message.encode(values, strict=False)))
         if info.has_counter:
             self._counters[message.frame_id] = values["counter"]
         if info.crc_byte is not None:
@@ -459,14 +518,16 @@ class FrameChecker:
         if rejection is not None:
             return self._reject(msg, *rejection)
         assert info is not None
-        try:
-            decoded = info.message.decode(bytes(msg.data), decode_choices=False, scaling=True)
-        except Exception as exc:  # a hostile payload must never escape as an error
-            return self._reject(msg, RejectReason.UNDECODABLE, str(exc))
-        if not isinstance(decoded, dict):
-            return self._reject(msg, RejectReason.UNDECODABLE, "not a plain message")
-        signals = {k: float(v) if isinstance(v, float) else int(v)  # type: ignore[arg-type]
-                   for k, v in decoded.items()}
+        if info.layout is not None:
+            signals = info.layout.decode(msg.data)
+        else:
+            try:
+                decoded = info.message.decode(bytes(msg.data), decode_choices=False)
+            except Exception as exc:  # a hostile payload must never escape as an error
+                return self._reject(msg, RejectReason.UNDECODABLE, str(exc))
+            if not isinstance(decoded, dict):
+                return self._reject(msg, RejectReason.UNDECODABLE, "not a plain message")
+            signals = {k: v for k, v in decoded.items() if isinstance(v, int | float)}
         for name in info.float_signals:
             if not math.isfinite(signals[name]):
                 return self._reject(msg, RejectReason.NOT_FINITE, f"{name} is {signals[name]}")

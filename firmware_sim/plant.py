@@ -433,7 +433,7 @@ class JointPhysics:
         angle, velocity, remaining = self._angle, self._velocity, dt
         # With constant input the velocity is monotone, so a step has at most two segments:
         # until the velocity reaches zero, then stuck or moving the other way.
-        while True:
+        for _segment in range(2):
             if velocity == 0.0:
                 if abs(u_net) <= config.coulomb:
                     break  # sticks for the rest of the step

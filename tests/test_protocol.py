@@ -161,3 +161,18 @@ def test_frame_bits_worst_case() -> None:
     # 8-byte base frame: 47 fixed + 64 data + floor((34 + 64 - 1) / 4) = 24 stuff bits.
     assert protocol.frame_bits(8) == 135
     assert protocol.frame_bits(0) == 55
+
+
+@pytest.mark.parametrize("name", [m.name for m in protocol.database().messages])
+def test_compiled_layout_equals_cantools(name: str) -> None:
+    message = protocol.database().get_message_by_name(name)
+    assert protocol._Layout.compiles(message)
+    layout = protocol._Layout(message)
+    rng = random.Random(name + "layout")
+    for _ in range(50):
+        values: dict[str, float] = dict(_random_values(name, rng))
+        values.update({s.name: rng.randint(0, 15 if s.name == "counter" else 255)
+                       for s in message.signals if s.name in ("counter", "crc")})
+        reference = message.encode(values, strict=False)
+        assert bytes(layout.encode(values)) == reference
+        assert layout.decode(reference) == message.decode(reference, decode_choices=False)

@@ -26,6 +26,7 @@ BUDGET_PCT = 50.0
 #: Signal names the codec treats as the alive counter and the CRC byte.
 COUNTER, CRC = "counter", "crc"
 
+#: The naming rule of armreg_embedded.protocol; each match is checked against the codec.
 _DRIVE_MESSAGE = re.compile(r"^DRIVE(\d+)_(\w+)$")
 
 
@@ -61,7 +62,7 @@ EVENT_ALLOWANCES: dict[str, EventAllowance] = {
 
 
 class DocError(Exception):
-    """The DBC cannot be documented as it stands (or the budget is blown)."""
+    """The DBC cannot be documented as it stands."""
 
 
 @dataclass(frozen=True)
@@ -290,6 +291,7 @@ def _hex(frame_id: int) -> str:
 def _num(value: float | None) -> str:
     if value is None:
         return "–"
+    # Float limits such as 3.4e38 are integral too; keep those in exponent form.
     if float(value).is_integer() and abs(value) < 1e15:
         return str(int(value))
     return repr(float(value))
@@ -560,7 +562,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                            "reinstall the package")
         load = bus_load()
         text = render(load)
-    except DocError as exc:
+    except (DocError, protocol.ProtocolError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     if args.write:

@@ -1,0 +1,149 @@
+"""Open the bus the user asked for, a python-can bus or the embedded simulator, with its clock."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import can
+
+
+class TimeBase(Protocol):
+    """The clock a session runs on: real time for real drives, virtual for the simulator."""
+
+    def now(self) -> float:
+        """Return the current time, s."""
+        ...
+
+    def wait_until(self, t: float) -> None:
+        """Return once time t, s, has come (in virtual time: make it come)."""
+        ...
+
+
+class RealTime:
+    """Monotonic wall-clock time from the moment of creation."""
+
+    def __init__(self) -> None:
+        self._start = time.monotonic()
+
+    def now(self) -> float:
+        """Return seconds since creation."""
+        return time.monotonic() - self._start
+
+    def wait_until(self, t: float) -> None:
+        """Sleep until t, s since creation."""
+        delay = t - self.now()
+        if delay > 0:
+            time.sleep(delay)
+
+
+@dataclass(frozen=True)
+class BusSelection:
+    """What the user chose on the command line: a python-can bus or the embedded simulator.
+
+    With no interface and no channel given and no python-can configuration found, the
+    embedded simulator is used, built from ``plant`` and ``hand`` (paths, or the defaults).
+    """
+
+    interface: str | None = None
+    channel: str | None = None
+    bitrate: int | None = None
+    plant: Path | None = None
+    hand: Path | None = None
+
+    @staticmethod
+    def add_arguments(parser: argparse.ArgumentParser) -> None:
+        """Add ``--interface --channel --bitrate --plant --hand`` to a parser."""
+        group = parser.add_argument_group(
+            "bus", "as python-can selects a bus (arguments, then its config file); "
+                   "with none, the embedded simulated arm")
+        group.add_argument("--interface", help="python-can interface, e.g. socketcan")
+        group.add_argument("--channel", help="python-can channel, e.g. vcan0")
+        group.add_argument("--bitrate", type=int, help="bitrate, bit/s")
+        group.add_argument("--plant", type=Path,
+                           help="plant file (TOML) of the embedded simulator")
+        group.add_argument("--hand", type=Path,
+                           help="hand route (CSV t,j1,j2,j3) of the embedded simulator")
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace) -> BusSelection:
+        """Build a selection from parsed ``add_arguments`` options."""
+        return cls(args.interface, args.channel, args.bitrate, args.plant, args.hand)
+
+    def python_can_config(self) -> dict[str, Any] | None:
+        """Return the python-can bus configuration chosen, or None for the embedded simulator."""
+        given = {k: v for k, v in (("interface", self.interface), ("channel", self.channel),
+                                   ("bitrate", self.bitrate)) if v is not None}
+        if "interface" in given or "channel" in given:
+            return given
+        try:
+            config = can.util.load_config()
+        except can.CanInterfaceNotImplementedError:
+            return None  # no python-can configuration anywhere: the embedded simulator
+        return {**config, **given}
+
+
+class Connection:
+    """A bus with its clock; closes the bus (and simulator) once, however often it is asked.
+
+    Parameters
+    ----------
+    bus : can.BusABC
+        The bus the host talks on.
+    clock : TimeBase
+        The time the session runs on.
+    description : str
+        One line for the operator and the log (interface, channel, or "embedded simulator").
+    simulated : bool
+        True for the embedded simulator.
+    """
+
+    def __init__(self, bus: can.BusABC, clock: TimeBase, description: str,
+                 simulated: bool) -> None:
+        self.bus = bus
+        self.clock = clock
+        self.description = description
+        self.simulated = simulated
+        self._closed = False
+
+    def close(self) -> None:
+        """Shut the bus down (idempotent)."""
+        if not self._closed:
+            self._closed = True
+            self.bus.shutdown()
+
+    def __enter__(self) -> Connection:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class BusError(RuntimeError):
+    """The selected bus cannot be opened."""
+
+
+def open_connection(selection: BusSelection) -> Connection:
+    """Open the selected bus; the embedded simulator when nothing is selected.
+
+    Raises
+    ------
+    BusError
+        With one line naming the interface and what went wrong.
+    """
+    config = selection.python_can_config()
+    if config is None:
+        from armreg_embedded.simulator import open_embedded  # the simulator only when asked
+        return open_embedded(selection.plant, selection.hand)
+    if selection.plant is not None or selection.hand is not None:
+        raise BusError("--plant and --hand configure the embedded simulator, not a real bus")
+    try:
+        bus = can.Bus(**config)
+    except (can.CanError, ValueError, ImportError, OSError) as exc:
+        raise BusError(f"cannot open bus {config.get('interface')!r} "
+                       f"channel {config.get('channel')!r}: {exc}") from None
+    return Connection(bus, RealTime(), f"{config.get('interface')} {config.get('channel')}",
+                      simulated=False)

@@ -1,0 +1,252 @@
+"""IDENTIFY: step each joint under the drive's P controller, record the responses, fit the model.
+
+The plan is the paper's: per joint a P gain (0.06, 0.095, 0.165 V/deg) and set-point steps of
+5, 10, …, 50 deg, each held until the joint has settled and then taken back, so every
+amplitude gives two responses (out and back). The run is tick-based: :meth:`Identification.step`
+is called once per host cycle with the time and never waits.
+"""
+
+from __future__ import annotations
+
+import bisect
+import enum
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from armreg_embedded import protocol
+from armreg_embedded.drives import Feedback, SetPoint
+from armreg_embedded.fit import FitResult, StepResponse, fit_joint
+from armreg_embedded.typechecking import NodeId
+
+#: Paper's identification gains, V/deg, and representative steps, deg, per joint.
+PAPER_P_GAINS: dict[NodeId, float] = {1: 0.06, 2: 0.095, 3: 0.165}
+PAPER_REPRESENTATIVE_DEG: dict[NodeId, float] = {1: 30.0, 2: 25.0, 3: 30.0}
+PAPER_STEPS_DEG: tuple[float, ...] = tuple(5.0 * k for k in range(1, 11))
+
+
+@dataclass(frozen=True)
+class JointPlan:
+    """How one joint is identified.
+
+    Attributes
+    ----------
+    node_id : int
+        The joint's drive.
+    p_gain : float
+        Proportional gain during identification, V/deg.
+    steps_deg : tuple of float
+        Step amplitudes, deg (taken in the direction that stays inside the joint's limits).
+    representative_deg : float
+        Step the paper's formula estimate reads.
+    settle_window : float
+        The joint counts as settled when it moved less than ``settle_band_counts`` encoder
+        counts over this long, s.
+    settle_band_counts : float
+        See ``settle_window``.
+    min_hold : float
+        Shortest time a step is held, s.
+    max_hold : float
+        Longest time a step may take to settle before identification is refused, s.
+    """
+
+    node_id: NodeId
+    p_gain: float
+    steps_deg: tuple[float, ...] = PAPER_STEPS_DEG
+    representative_deg: float = 30.0
+    settle_window: float = 0.3
+    settle_band_counts: float = 2.0
+    min_hold: float = 0.5
+    max_hold: float = 30.0
+
+
+def paper_plan(nodes: Sequence[NodeId]) -> tuple[JointPlan, ...]:
+    """Return the paper's plan for the given joints (node ids 1–3 have the paper's gains)."""
+    return tuple(JointPlan(n, PAPER_P_GAINS.get(n, 0.1),
+                           representative_deg=PAPER_REPRESENTATIVE_DEG.get(n, 30.0))
+                 for n in nodes)
+
+
+class IdentificationError(RuntimeError):
+    """Identification could not be completed or its result must not be used."""
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """What the drive reported of a joint before identification."""
+
+    quantum_deg: float
+    v_max: float
+    loop_hz: float
+    min_deg: float
+    max_deg: float
+
+
+@dataclass(frozen=True)
+class RecordedStep:
+    """A recorded step with the absolute set-points around it (for the session log)."""
+
+    node_id: NodeId
+    index: int
+    start_setpoint: float
+    setpoint: float
+    start_angle: float
+    response: StepResponse
+
+
+class _Phase(enum.Enum):
+    SETTLE_START = enum.auto()
+    STEP = enum.auto()
+    DONE = enum.auto()
+
+
+@dataclass
+class _JointRun:
+    plan: JointPlan
+    limits: JointLimits
+    base: float
+    direction: float
+    targets: list[float]
+    phase: _Phase = _Phase.SETTLE_START
+    index: int = -1
+    setpoint: float = 0.0
+    step_start: float = 0.0
+    start_angle: float = 0.0
+    start_setpoint: float = 0.0
+    samples_t: list[float] = field(default_factory=list)
+    samples_y: list[float] = field(default_factory=list)
+    recorded: list[RecordedStep] = field(default_factory=list)
+
+
+def _targets(plan: JointPlan, base: float, limits: JointLimits) -> tuple[float, list[float]]:
+    """Choose the step direction that keeps the largest step inside the limits."""
+    reach = max(plan.steps_deg)
+    margin = 2.0
+    for direction in (1.0, -1.0):
+        if limits.min_deg + margin <= base + direction * reach <= limits.max_deg - margin:
+            targets: list[float] = []
+            for amplitude in plan.steps_deg:
+                targets += [base + direction * amplitude, base]
+            return direction, targets
+    raise IdentificationError(
+        f"joint {plan.node_id}: a {reach:g} deg step from {base:.1f} deg leaves its limits "
+        f"[{limits.min_deg:g}, {limits.max_deg:g}]")
+
+
+class Identification:
+    """The identification of several joints at once, each with its own plan.
+
+    Parameters
+    ----------
+    plans : sequence of JointPlan
+        One plan per joint.
+    limits : dict
+        Per node, the drive's encoder quantum, supply, loop rate and position limits.
+    start : dict
+        Per node, the joint angle where identification starts, deg.
+    now : float
+        Start time, s.
+    """
+
+    def __init__(self, plans: Sequence[JointPlan], limits: dict[NodeId, JointLimits],
+                 start: dict[NodeId, float], now: float) -> None:
+        self._runs: dict[NodeId, _JointRun] = {}
+        for plan in plans:
+            direction, targets = _targets(plan, start[plan.node_id], limits[plan.node_id])
+            run = _JointRun(plan, limits[plan.node_id], start[plan.node_id], direction,
+                            targets, setpoint=start[plan.node_id], step_start=now)
+            self._runs[plan.node_id] = run
+        self._frame_time = protocol.frame_bits(8) / protocol.bitrate()
+
+    @property
+    def done(self) -> bool:
+        """True once every joint has run all its steps."""
+        return all(r.phase is _Phase.DONE for r in self._runs.values())
+
+    def setpoints(self) -> dict[NodeId, SetPoint]:
+        """Return the set-point each joint should have now."""
+        return {n: SetPoint(r.setpoint) for n, r in self._runs.items()}
+
+    def progress(self) -> dict[NodeId, tuple[int, int]]:
+        """Return per joint (steps recorded, steps planned)."""
+        return {n: (len(r.recorded), len(r.targets)) for n, r in self._runs.items()}
+
+    def observe(self, node: NodeId, feedback: Feedback) -> None:
+        """Record one feedback sample of a joint (called for every feedback frame)."""
+        run = self._runs.get(node)
+        if run is None or run.phase is _Phase.DONE:
+            return
+        # The sample was taken one frame time before it arrived.
+        run.samples_t.append(feedback.t - self._frame_time)
+        run.samples_y.append(feedback.position)
+
+    def step(self, now: float) -> list[RecordedStep]:
+        """Advance every joint's plan; return the steps completed in this cycle.
+
+        Raises
+        ------
+        IdentificationError
+            If a joint does not settle within its plan's ``max_hold``.
+        """
+        completed: list[RecordedStep] = []
+        for run in self._runs.values():
+            if run.phase is _Phase.DONE or not self._settled(run, now):
+                continue
+            if run.phase is _Phase.STEP:
+                completed.append(self._record(run))
+            self._next_step(run, now)
+        return completed
+
+    def _settled(self, run: _JointRun, now: float) -> bool:
+        held = now - run.step_start
+        if held > run.plan.max_hold:
+            raise IdentificationError(
+                f"joint {run.plan.node_id}: step to {run.setpoint:.2f} deg did not settle "
+                f"within {run.plan.max_hold:g} s")
+        if held < run.plan.min_hold or not run.samples_t:
+            return False
+        window_start = run.samples_t[-1] - run.plan.settle_window
+        if run.samples_t[0] > window_start:
+            return False
+        recent = run.samples_y[bisect.bisect_left(run.samples_t, window_start):]
+        band = run.plan.settle_band_counts * run.limits.quantum_deg
+        return max(recent) - min(recent) <= band
+
+    def _record(self, run: _JointRun) -> RecordedStep:
+        t = np.array(run.samples_t) - run.step_start
+        y = np.array(run.samples_y) - run.start_angle
+        keep = t >= 0.0
+        response = StepResponse(
+            t=t[keep], y=y[keep], step_deg=run.setpoint - run.start_setpoint,
+            p_gain=run.plan.p_gain, v_max=run.limits.v_max,
+            quantum_deg=run.limits.quantum_deg, loop_hz=run.limits.loop_hz,
+            start_error_deg=run.start_setpoint - run.start_angle)
+        step = RecordedStep(run.plan.node_id, run.index, run.start_setpoint, run.setpoint,
+                            run.start_angle, response)
+        run.recorded.append(step)
+        return step
+
+    def _next_step(self, run: _JointRun, now: float) -> None:
+        run.index += 1
+        if run.index >= len(run.targets):
+            run.phase = _Phase.DONE
+            return
+        run.phase = _Phase.STEP
+        run.start_angle = run.samples_y[-1]
+        run.start_setpoint = run.setpoint
+        run.setpoint = run.targets[run.index]
+        # The drive acts on the new set-point at its first tick after the frame: on average
+        # half a loop period after the frame arrived.
+        run.step_start = now + self._frame_time + 0.5 / run.limits.loop_hz
+        run.samples_t.clear()
+        run.samples_y.clear()
+
+    def fit(self) -> dict[NodeId, FitResult]:
+        """Fit every joint over all its recorded steps."""
+        return {n: fit_joint([s.response for s in r.recorded], r.plan.representative_deg)
+                for n, r in self._runs.items()}
+
+    def recorded(self, node: NodeId) -> list[RecordedStep]:
+        """Return a joint's recorded steps."""
+        return list(self._runs[node].recorded)
