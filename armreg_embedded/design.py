@@ -20,9 +20,9 @@ The gains downloaded to a drive (``design_pid``) place the same three poles exac
 discrete loop the drive runs (zero-order-hold plant, forward-Euler integral, filtered
 backward-difference derivative), because emulating the continuous gains at 1 kHz cannot both
 filter the derivative enough for the encoder and keep the 2 % settling time: with Tf = 0 the
-D term turns one encoder count into up to 28 V on joint 3, and every filter that tames it
-slows the settling past 0.13 s. The derivative filter adds a fourth closed-loop pole, which
-is placed too, at ``filter_ratio`` times b; Tf follows from it.
+D term turns one encoder count into 28 V on joint 3, and a derivative filter anywhere from b
+to 5 b slows the emulated loop's settling past 0.13 s on every joint. The derivative filter
+adds a fourth closed-loop pole, which is placed too, at ``filter_ratio`` times b; Tf follows.
 """
 
 from __future__ import annotations
@@ -102,7 +102,7 @@ class DesignSpec:
         """The third, real closed-loop pole [1/s]."""
         return self.b_multiplier * self.zd * self.wd
 
-    def poles(self) -> Array:
+    def poles(self) -> NDArray[np.complex128]:
         """Return the designed continuous closed-loop poles [1/s]: -b and the dominant pair."""
         real, imag = -self.zd * self.wd, self.wd * math.sqrt(1.0 - self.zd**2)
         return np.array([-self.b, complex(real, imag), complex(real, -imag)])
@@ -181,8 +181,11 @@ def paper_eq7_gains(gain: float, a: float, spec: DesignSpec) -> PidGains:
     """
     placed = pole_placement_gains(gain, a, spec)
     return PidGains(
-        kp=(2.0 * spec.zd * spec.wd + spec.wd**2) / gain, ki=placed.ki, kd=placed.kd,
-        loop_hz=spec.loop_hz, v_limit=spec.v_limit,
+        kp=(2.0 * spec.zd * spec.wd + spec.wd**2) / gain,
+        ki=placed.ki,
+        kd=placed.kd,
+        loop_hz=spec.loop_hz,
+        v_limit=spec.v_limit,
     )
 
 
@@ -278,8 +281,23 @@ def _alpha(gains: PidGains) -> float:
     return gains.tf / (gains.tf + 1.0 / gains.loop_hz)
 
 
-def _loop_polys(plant: _Sampled, gains: PidGains) -> dict[str, Array]:
-    """Polynomials in z of the discrete loop: plant, controller from r and y, characteristic."""
+class _Loop(NamedTuple):
+    """The drive's discrete loop with one PID: controller u = (c_r r - c_y y)/c_den, plant."""
+
+    plant: _Sampled
+    c_den: Array
+    c_y: Array
+    c_r: Array
+    char: Array  # characteristic polynomial den·c_den + num·c_y
+
+    @property
+    def reference(self) -> tuple[Array, Array]:
+        """Numerator and denominator in z from set-point to angle."""
+        return np.polymul(self.plant.num, self.c_r), self.char
+
+
+def _close_loop(plant: _Sampled, gains: PidGains) -> _Loop:
+    """Close the drive's loop around the sampled plant."""
     c_den, p, i, d = _controller_basis(_alpha(gains), plant.dt)
     kdd = gains.kd / (gains.tf + plant.dt)
     c_y = np.polyadd(np.polyadd(gains.kp * p, gains.ki * i), kdd * d)
@@ -287,7 +305,7 @@ def _loop_polys(plant: _Sampled, gains: PidGains) -> dict[str, Array]:
     if gains.ki == 0.0:  # no integrator: (z-1) divides out of the controller exactly
         c_den, c_y, c_r = (np.polydiv(poly, [1.0, -1.0])[0] for poly in (c_den, c_y, c_r))
     char = np.polyadd(np.polymul(plant.den, c_den), np.polymul(plant.num, c_y))
-    return {"c_den": c_den, "c_y": c_y, "c_r": c_r, "char": char}
+    return _Loop(plant, c_den, c_y, c_r, char)
 
 
 def _step_info(system: control.TransferFunction, horizon_s: float) -> dict[str, float]:
@@ -348,23 +366,23 @@ def verify_pid(
 def _verify(plant: _Sampled, gains: PidGains, spec: DesignSpec, quantum_deg: float) -> Verification:
     """Verify gains on the sampled plant; see ``verify_pid``."""
     dt = plant.dt
-    polys = _loop_polys(plant, gains)
-    reference = control.tf(np.polymul(plant.num, polys["c_r"]), polys["char"], dt)
-    voltage = control.tf(np.polymul(plant.den, polys["c_r"]), polys["char"], dt)
-    loop = control.tf(
-        np.polymul(plant.num, polys["c_y"]), np.polymul(plant.den, polys["c_den"]), dt
-    )
+    closed = _close_loop(plant, gains)
+    reference = control.tf(*closed.reference, dt)
+    voltage = control.tf(np.polymul(plant.den, closed.c_r), closed.char, dt)
+    loop = control.tf(np.polymul(plant.num, closed.c_y), np.polymul(plant.den, closed.c_den), dt)
     poles_z = np.asarray(control.poles(reference), dtype=complex)
     poles_s = np.log(poles_z) / dt
     stable = bool(np.all(np.abs(poles_z) < 1.0))
-    noise = gains.kd / (gains.tf + dt) * quantum_deg
+    noise = float(gains.kd / (gains.tf + dt) * quantum_deg)
     failures = []
     if stable:
         horizon = _horizon_s(poles_s)
         info = _step_info(reference, horizon)
         u_step = control.step_response(voltage, timepts=np.arange(0.0, horizon, dt))
         peak_u = float(np.max(np.abs(u_step.outputs)))
-        overshoot, settling, rise = info["Overshoot"], info["SettlingTime"], info["RiseTime"]
+        overshoot, settling, rise = (
+            float(info[k]) for k in ("Overshoot", "SettlingTime", "RiseTime")
+        )
         margins = _margins(loop)
         if overshoot > 100.0 * (spec.pot + spec.pot_tolerance):
             failures.append(
@@ -394,7 +412,7 @@ def _verify(plant: _Sampled, gains: PidGains, spec: DesignSpec, quantum_deg: flo
         crossover_rad_s=margins[2],
         delay_margin_s=margins[3],
         peak_u_per_deg=peak_u,
-        max_linear_step_deg=gains.v_limit / peak_u,
+        max_linear_step_deg=gains.v_limit / peak_u if peak_u > 0.0 else math.inf,
         noise_v_per_quantum=noise,
         failures=tuple(failures),
     )
@@ -447,11 +465,11 @@ def design_pid(
     """Design and verify the drive PID of one joint.
 
     Places the three spec poles and the derivative filter's pole exactly in the discrete loop,
-    puts the derivative on the measurement (gamma = 0: with kd/(Tf+T) of hundreds of V/deg a
+    puts the derivative on the measurement (gamma = 0: with kd/(Tf+T) = 150-1300 V/deg here a
     set-point step would saturate the drive through the D term alone), and picks the largest
     proportional set-point weight beta whose reference step still meets the overshoot spec;
-    beta = 0 is the I-PD limit. The set-point zeros of a plain PID raise the overshoot to
-    about 9 % (25 % with D on the measurement but beta = 1).
+    beta = 0 is the I-PD limit. On the error alone (beta = gamma = 1) the PID's set-point zeros
+    raise the overshoot to 8-10 % with the continuous gains and to 17-23 % with these.
 
     Parameters
     ----------
@@ -488,7 +506,7 @@ def design_pid(
             f"even the unfiltered derivative leaves it at z = {gap(lo) + z4_target:.3f}"
         )
     alpha = brentq(gap, lo, hi, xtol=1e-12)
-    (kp, ki, kdd), _ = _place(plant, spec, alpha)
+    kp, ki, kdd = (float(g) for g in _place(plant, spec, alpha)[0])
     tf = alpha * dt / (1.0 - alpha)
     if not (np.isfinite([kp, ki, kdd]).all() and min(kp, ki, kdd) >= 0.0):
         raise DesignError(
@@ -511,8 +529,7 @@ def _largest_beta(plant: _Sampled, gains: PidGains, spec: DesignSpec) -> float:
     """
 
     def excess(beta: float) -> float:
-        polys = _loop_polys(plant, _weighted(gains, beta))
-        num, char = np.polymul(plant.num, polys["c_r"]), polys["char"]
+        num, char = _close_loop(plant, _weighted(gains, beta)).reference
         horizon = _horizon_s(np.log(np.roots(char).astype(complex)) / plant.dt)
         response = lfilter(num, char, np.ones(math.ceil(horizon / plant.dt)))
         final = np.polyval(num, 1.0) / np.polyval(char, 1.0)

@@ -39,6 +39,27 @@ MISSED_HEARTBEATS = 3
 ANSWER_TIMEOUT = 0.5
 
 
+#: Time one 8-byte frame takes on the wire at the DBC bitrate (worst-case stuffing), s.
+FRAME_TIME = protocol.frame_bits(8) / protocol.bitrate()
+
+
+def sample_time(feedback: Feedback) -> float:
+    """Return when a feedback sample was taken: one frame time before it arrived, s."""
+    return feedback.t - FRAME_TIME
+
+
+def first_tick_after(sent_at: float, tick_seen: float, loop_hz: float, drives: int) -> float:
+    """Return when a drive first acts on a frame the host sent at ``sent_at``, s.
+
+    The drive acts at its first control tick after the frame arrives (one frame time after
+    it was sent). Its ticks fall every loop period from ``tick_seen``, a feedback sample
+    time, which may be late by the feedback of the other ``drives - 1`` drives of that tick.
+    """
+    period = 1.0 / loop_hz
+    tick = tick_seen - (drives - 1) * FRAME_TIME
+    return tick + math.ceil((sent_at + FRAME_TIME - tick) / period) * period
+
+
 class DriveError(RuntimeError):
     """A drive did not answer, answered with an error, or does not speak our protocol."""
 
@@ -346,7 +367,8 @@ class DriveGroup:
             if client.state is state and mode in (DriveMode.NONE, client.mode):
                 continue
             for command in route:
-                if client.state is PowerState.ENABLED and command is DriveCommand.SHUTDOWN:
+                if (state is PowerState.ENABLED and client.state is PowerState.ENABLED
+                        and command is DriveCommand.SHUTDOWN):
                     continue  # already on: a mode change alone
                 self.command(node, command, mode)
         self.run_until(

@@ -148,11 +148,14 @@ def advance_joint(
     omega_end = gain * (u - coulomb * direction) / a  # velocity this voltage drives towards
     decay = math.exp(-a * dt)
     omega_next = omega_end + (omega - omega_end) * decay
-    if omega_next * direction > 0.0:
+    # From rest the joint moves off in the direction it is driven, so only a moving joint stops.
+    if omega == 0.0 or omega_next * direction > 0.0:
         return theta + omega_end * dt - (omega - omega_end) * math.expm1(-a * dt) / a, omega_next
-    # The velocity reaches zero at t_stop < dt: the friction force changes there.
+    # The velocity reaches zero at t_stop <= dt: the friction force changes there.
     t_stop = math.log1p(-omega / omega_end) / a
     theta_stop = theta + omega_end * t_stop + omega / a
+    if t_stop >= dt:
+        return theta_stop, 0.0
     return advance_joint(theta_stop, 0.0, u, gain, a, coulomb, dt - t_stop)
 
 
@@ -338,7 +341,7 @@ def _zeta_from_crossings(ratio: float) -> tuple[float, str]:
 def formula_estimate(step: StepResponse) -> FormulaEstimate:
     """Apply the paper's identification formulas to one step, honestly where they do not apply.
 
-    With a visible overshoot (more than one encoder quantum) zeta comes from the percent
+    With a visible overshoot (more than one encoder count) zeta comes from the percent
     overshoot, zeta = -ln(POT)/sqrt(pi² + ln² POT), and wn from the 2 % settling time,
     wn = 4/(zeta ts). The paper's responses do not overshoot (zeta ≈ 2-3.5), so overshoot carries
     no information; then zeta is found from the ratio t10/t90 of the 10 % and 90 % crossing
@@ -361,14 +364,12 @@ def formula_estimate(step: StepResponse) -> FormulaEstimate:
         The estimate, with the method used and a note.
     """
     ref = step.reference_deg
-    sign = math.copysign(1.0, ref)
-    y = sign * step.y  # the response in the direction of the step
+    y = math.copysign(1.0, ref) * step.y  # the response in the direction of the step
     tail = y[int(0.9 * y.size) :]
     settled = float(np.ptp(tail)) <= SETTLING_BAND * abs(ref) + step.quantum_deg
     final = float(tail.mean()) if settled else abs(ref)
     coulomb = step.p_gain * max(abs(ref) - final, 0.0) if settled else 0.0
     note = "" if settled else "not settled within the record: final value taken as the set-point; "
-    overshoot = float(y.max()) - final
 
     def result(zeta: float, wn: float, method: str, text: str) -> FormulaEstimate:
         gain, a = wn * wn / step.p_gain, 2.0 * zeta * wn
@@ -378,23 +379,26 @@ def formula_estimate(step: StepResponse) -> FormulaEstimate:
     # dither); a response still creeping up must not read as an overshoot of its tail mean.
     if float(y.max()) - float(y[-1]) > 1.5 * step.quantum_deg:
         outside = np.nonzero(np.abs(y - final) > SETTLING_BAND * final)[0]
-        if outside.size == 0 or outside[-1] + 1 >= y.size:
-            return result(math.nan, math.nan, "unavailable", "overshoot, but never settles in band")
-        log_pot = math.log(overshoot / final)
-        zeta = -log_pot / math.hypot(math.pi, log_pot)
+        if not settled or outside[-1] + 1 >= y.size:
+            return result(math.nan, math.nan, "unavailable", "overshoots, but has not settled")
+        pot = (float(y.max()) - final) / final
+        zeta = -math.log(pot) / math.hypot(math.pi, math.log(pot))
         settling = float(step.t[outside[-1] + 1])
         return result(
-            zeta, 4.0 / (zeta * settling), "overshoot+settling",
-            f"overshoot {100 * overshoot / final:.2f} %, 2 % settling time {settling:.3f} s",
+            zeta,
+            4.0 / (zeta * settling),
+            "overshoot+settling",
+            f"overshoot {100.0 * pot:.2f} %, 2 % settling time {settling:.3f} s",
         )
+    text = "no overshoot (it never rises more than one encoder count above where it ends)"
     t10, t90 = (_crossing_time(step.t, y, level * final) for level in (0.1, 0.9))
-    text = "no overshoot (peak within one encoder quantum of the final value)"
     if not t90 > t10 > 0.0:
         return result(math.nan, math.nan, "unavailable", text + "; 10/90 % crossings not in record")
     zeta, clamp = _zeta_from_crossings(t10 / t90)
-    wn = _overdamped_crossing(zeta, 0.9) / t90
     return result(
-        zeta, wn, "10/90 % crossing times",
+        zeta,
+        _overdamped_crossing(zeta, 0.9) / t90,
+        "10/90 % crossing times",
         f"{text}: zeta, wn from t10 = {t10:.3f} s, t90 = {t90:.3f} s of an overdamped "
         f"second-order step.{clamp}",
     )
@@ -496,6 +500,8 @@ def _usable(step: StepResponse) -> str | None:
         return "fewer than 10 samples or non-finite data"
     if np.any(np.diff(step.t) <= 0.0):
         return "sample times not increasing"
+    if step.step_deg == 0.0:
+        return "zero step"
     moved = float(np.abs(step.y).max()) / step.quantum_deg
     if moved < MIN_MOTION_QUANTA:
         return f"moved only {moved:.0f} quanta (< {MIN_MOTION_QUANTA:g})"
@@ -512,7 +518,10 @@ def _least_squares(
     """
     sol = least_squares(residuals, start, bounds=(lower, np.inf), x_scale="jac", diff_step=1e-6)
     dof = max(sol.fun.size - sol.x.size, 1)
-    cov = (2.0 * sol.cost / dof) * np.linalg.inv(sol.jac.T @ sol.jac)
+    try:
+        cov = (2.0 * sol.cost / dof) * np.linalg.inv(sol.jac.T @ sol.jac)
+    except np.linalg.LinAlgError:  # a parameter the data do not determine
+        return np.asarray(sol.x, dtype=float), np.full(sol.x.size, np.inf)
     return np.asarray(sol.x, dtype=float), np.sqrt(np.abs(np.diag(cov)))
 
 
@@ -569,7 +578,7 @@ def fit_joint(
         est, std = _least_squares(
             (start[0], start[1], min(start[2], 0.5 * v_max)), (1e-6, 1e-3, 0.0), joint_residuals
         )
-    except (ValueError, np.linalg.LinAlgError) as exc:
+    except ValueError as exc:
         return FitResult(None, (), formula, excluded, f"least squares failed: {exc}")
     model = JointModel(*(float(v) for v in est), *(float(v) for v in std))
 
@@ -582,11 +591,15 @@ def fit_joint(
         alone, _ = _least_squares((model.K, model.a), (1e-6, 1e-3), step_residuals)
         err = float(np.linalg.norm(fitted - step.y))
         spread = float(np.linalg.norm(step.y - step.y.mean()))
-        per_step.append(StepEstimate(
-            step.step_deg, float(alone[0]), float(alone[1]),
-            100.0 * err / math.sqrt(step.y.size) / abs(step.step_deg),
-            100.0 * (1.0 - err / spread) if spread > 0.0 else math.nan,
-        ))
+        per_step.append(
+            StepEstimate(
+                step.step_deg,
+                float(alone[0]),
+                float(alone[1]),
+                100.0 * err / math.sqrt(step.y.size) / abs(step.step_deg),
+                100.0 * (1.0 - err / spread) if spread > 0.0 else math.nan,
+            )
+        )
     refusal = _refusal(model, per_step, max_nrmse_pct, max_rel_std)
     return FitResult(model, tuple(per_step), formula, excluded, refusal)
 

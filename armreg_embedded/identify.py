@@ -15,8 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from armreg_embedded import protocol
-from armreg_embedded.drives import Feedback, SetPoint
+from armreg_embedded.drives import Feedback, SetPoint, first_tick_after, sample_time
 from armreg_embedded.fit import FitResult, StepResponse, fit_joint
 from armreg_embedded.typechecking import NodeId
 
@@ -157,7 +156,6 @@ class Identification:
             run = _JointRun(plan, limits[plan.node_id], start[plan.node_id], direction,
                             targets, setpoint=start[plan.node_id], step_start=now)
             self._runs[plan.node_id] = run
-        self._frame_time = protocol.frame_bits(8) / protocol.bitrate()
 
     @property
     def done(self) -> bool:
@@ -177,8 +175,7 @@ class Identification:
         run = self._runs.get(node)
         if run is None or run.phase is _Phase.DONE:
             return
-        # The sample was taken one frame time before it arrived.
-        run.samples_t.append(feedback.t - self._frame_time)
+        run.samples_t.append(sample_time(feedback))
         run.samples_y.append(feedback.position)
 
     def step(self, now: float) -> list[RecordedStep]:
@@ -236,9 +233,8 @@ class Identification:
         run.start_angle = run.samples_y[-1]
         run.start_setpoint = run.setpoint
         run.setpoint = run.targets[run.index]
-        # The drive acts on the new set-point at its first tick after the frame: on average
-        # half a loop period after the frame arrived.
-        run.step_start = now + self._frame_time + 0.5 / run.limits.loop_hz
+        run.step_start = first_tick_after(now, run.samples_t[-1], run.limits.loop_hz,
+                                          len(self._runs))
         run.samples_t.clear()
         run.samples_y.clear()
 

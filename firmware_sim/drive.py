@@ -60,7 +60,8 @@ class _SetPoint:
 
 @dataclass
 class _LoopState:
-    """Controller memory: integrator, filtered derivative and last derivative input."""
+    """Controller memory: integrator, filtered derivative, last derivative input, and the
+    position the loop started from (the origin of the set-point weighting)."""
 
     integral: float = 0.0
     derivative: float = 0.0
@@ -294,16 +295,20 @@ class DriveFirmware:
         """
         p = self.params
         period = self.loop_period
-        error = reference - self.position
-        derivative_input = p["setpoint_weight_d"] * reference - self.position
         loop = self._loop
+        error = reference - self.position
+        # Weights act on the set-point's change since the loop started, so enabling at any
+        # angle is bumpless: beta r - y is read as beta (r - r0) - (y - r0).
+        origin = loop.hold_position
+        derivative_input = p["setpoint_weight_d"] * (reference - origin) - self.position
         if loop.last_derivative_input is not None:
             tf = p["derivative_filter"]
             alpha = tf / (tf + period)
             loop.derivative = alpha * loop.derivative + p["kd"] / (tf + period) * (
                 derivative_input - loop.last_derivative_input)
         loop.last_derivative_input = derivative_input
-        unsaturated = (p["kp"] * (p["setpoint_weight_p"] * reference - self.position)
+        unsaturated = (p["kp"] * (p["setpoint_weight_p"] * (reference - origin)
+                                  - (self.position - origin))
                        + loop.integral + loop.derivative + feedforward)
         output = _clip(unsaturated, limit)
         self.saturated = output != unsaturated

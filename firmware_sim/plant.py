@@ -289,8 +289,9 @@ def load_plant(path: Path | None = None) -> PlantConfig:
         raise PlantFileError(f"{label}: {exc}") from None
 
 
-# Below this dimensionless decay a*t, (t - (1 - e^{-at})/a)/a cancels badly; its Taylor
-# series (error < x^6/5040 relative) is exact to float rounding there and covers a == 0.
+# Below this dimensionless decay x = a*t, g2 = (t - (1 - e^{-x})/a)/a cancels badly; its
+# Taylor series, cut after x^5 (error < x^6/20000 relative), is exact to float rounding
+# there and also covers a == 0.
 _SERIES_LIMIT = 1e-2
 
 

@@ -233,8 +233,7 @@ def test_garbage_is_refused() -> None:
     rng = np.random.default_rng(1)
     t = np.arange(1000) * 0.002
     steps = [
-        StepResponse(t, rng.normal(0.0, 5.0, t.size), amp, 0.06, 48.0, 0.0035)
-        for amp in AMPLITUDES
+        StepResponse(t, rng.normal(0.0, 5.0, t.size), amp, 0.06, 48.0, 0.0035) for amp in AMPLITUDES
     ]
     result = fit_joint(steps)
     assert not result.ok
@@ -247,8 +246,7 @@ def test_barely_moving_steps_are_refused() -> None:
     joint = PAPER[1]
     t = np.arange(1000) * 0.002
     still = [
-        StepResponse(t, np.zeros(t.size), amp, 0.06, 48.0, joint.quantum)
-        for amp in AMPLITUDES
+        StepResponse(t, np.zeros(t.size), amp, 0.06, 48.0, joint.quantum) for amp in AMPLITUDES
     ]
     result = fit_joint(still)
     assert result.model is None and len(result.excluded) == len(still)

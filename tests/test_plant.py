@@ -126,25 +126,49 @@ def test_coasting_joint_stops_at_closed_form_time_and_stays(dt: float) -> None:
         assert joint.angle_deg == pytest.approx(stop_angle, rel=REL)
 
 
+REVERSE_U, REVERSE_S = -2.0, 1.0  # input and duration of the reversing step
+
+
+def reversal_reference(
+    config: JointConfig, angle0: float, velocity0: float
+) -> tuple[float, float, float]:
+    """Closed form of a forward-moving joint under REVERSE_U for REVERSE_S seconds.
+
+    Returns the angle where it stops and the angle and velocity at the end: moving forward
+    the input is u - c until the joint stops, then u + c backwards.
+    """
+    forward = config.K * (REVERSE_U - config.coulomb)
+    stop_time = math.log(1.0 - config.a * velocity0 / forward) / config.a
+    stop_angle, _ = closed_form(
+        angle0, velocity0, config.K, config.a, REVERSE_U - config.coulomb, stop_time
+    )
+    end_angle, end_velocity = closed_form(
+        stop_angle, 0.0, config.K, config.a, REVERSE_U + config.coulomb, REVERSE_S - stop_time
+    )
+    return stop_angle, end_angle, end_velocity
+
+
 def test_reversal_within_one_step_matches_piecewise_closed_form() -> None:
     config = replace(FREE, coulomb=0.05)
     single, fine = spin_up(config, 3.0, 0.5), spin_up(config, 3.0, 0.5)
-    angle0, velocity0 = single.angle_deg, single.velocity_dps
-    u, duration = -2.0, 1.0
-    # Moving forward the input is u - c until the joint stops, then u + c backwards.
-    forward = config.K * (u - config.coulomb)
-    stop_time = math.log(1.0 - config.a * velocity0 / forward) / config.a
-    stop_angle, _ = closed_form(
-        angle0, velocity0, config.K, config.a, u - config.coulomb, stop_time
-    )
-    expected = closed_form(
-        stop_angle, 0.0, config.K, config.a, u + config.coulomb, duration - stop_time
-    )
-    single.step(u, duration)
-    run(fine, u, duration, 1e-3)
+    _, end_angle, end_velocity = reversal_reference(config, single.angle_deg, single.velocity_dps)
+    single.step(REVERSE_U, REVERSE_S)
+    run(fine, REVERSE_U, REVERSE_S, 1e-3)
     for physics in (single, fine):
-        assert physics.angle_deg == pytest.approx(expected[0], rel=REL)
-        assert physics.velocity_dps == pytest.approx(expected[1], rel=REL)
+        assert physics.angle_deg == pytest.approx(end_angle, rel=REL)
+        assert physics.velocity_dps == pytest.approx(end_velocity, rel=REL)
+
+
+def test_stop_reached_before_reversing_within_one_step_holds_the_joint() -> None:
+    config = replace(FREE, coulomb=0.05)
+    free = spin_up(config, 3.0, 0.5)
+    stop_angle, end_angle, _ = reversal_reference(config, free.angle_deg, free.velocity_dps)
+    # A hard stop between where the joint is and where it would have turned back.
+    limited = replace(config, max_deg=(free.angle_deg + stop_angle) / 2)
+    assert end_angle < limited.max_deg
+    joint = spin_up(limited, 3.0, 0.5)
+    joint.step(REVERSE_U, REVERSE_S)
+    assert (joint.angle_deg, joint.velocity_dps) == (limited.max_deg, 0.0)
 
 
 # --- saturation, hard stops, encoder, jam ------------------------------------------------

@@ -1,0 +1,521 @@
+"""A supervisor session: drives, state machine, profile and session log on one connection.
+
+The session owns the host loop. Each phase is a tick-based object stepped once per cycle by
+:meth:`Session.run`, which also watches the drives' health (a fault or three missed
+heartbeats sends the supervisor to FAULT and stops the phase) and logs what happens.
+"""
+
+from __future__ import annotations
+
+import datetime
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import can
+import control
+import numpy as np
+
+from armreg_embedded.connection import Connection
+from armreg_embedded.design import (
+    PAPER_EQ9_GAINS,
+    DesignError,
+    DesignSpec,
+    PidDesign,
+    PidGains,
+    design_pid,
+    verify_pid,
+)
+from armreg_embedded.drives import (
+    DriveError,
+    DriveGroup,
+    Feedback,
+    SetPoint,
+    first_tick_after,
+    sample_time,
+)
+from armreg_embedded.fit import FitResult
+from armreg_embedded.identify import (
+    Identification,
+    IdentificationError,
+    JointLimits,
+    JointPlan,
+    RecordedStep,
+    paper_plan,
+)
+from armreg_embedded.profile import GAIN_KEYS, Profile
+from armreg_embedded.protocol import DriveMode, PowerState
+from armreg_embedded.session_log import SessionLog
+from armreg_embedded.supervisor import StateChange, Supervisor, SupervisorState
+from armreg_embedded.typechecking import NodeId
+
+#: Longest a whole phase may run, s of session time.
+PHASE_TIMEOUT = 3600.0
+
+
+class PhaseError(RuntimeError):
+    """A phase stopped before its end (drive fault, missed heartbeats, E-stop)."""
+
+
+@dataclass(frozen=True)
+class DataPaths:
+    """Where a session keeps its files.
+
+    Attributes
+    ----------
+    profile : Path
+        Profile file (models and gains).
+    routes : Path
+        Route store folder.
+    logs : Path
+        Session log folder.
+    """
+
+    profile: Path
+    routes: Path
+    logs: Path
+
+    @classmethod
+    def under(cls, root: Path, logs: Path | None = None) -> DataPaths:
+        """Return the standard layout below a data folder."""
+        return cls(root / "profile.json", root / "routes", logs or root / "sessions")
+
+
+@dataclass(frozen=True)
+class StepCheck:
+    """A step measured on the arm under the downloaded gains.
+
+    Attributes
+    ----------
+    node_id : int
+        The joint.
+    amplitude_deg : float
+        Step size, deg.
+    overshoot_pct : float
+        Overshoot, % of the step.
+    settling_time_s : float
+        2 % settling time, s.
+    peak_volts : float
+        Largest |applied voltage|, V.
+    saturated_s : float
+        Time the output spent at its limit, s.
+    t, y, u : list of float
+        Time from the step, s; angle from the start, deg; applied voltage, V.
+    """
+
+    node_id: NodeId
+    amplitude_deg: float
+    overshoot_pct: float
+    settling_time_s: float
+    peak_volts: float
+    saturated_s: float
+    t: list[float]
+    y: list[float]
+    u: list[float]
+
+    @classmethod
+    def measure(cls, node: NodeId, amplitude: float, start: float, t0: float,
+                samples: list[Feedback]) -> StepCheck:
+        """Compute the figures from feedback samples of the step."""
+        t = np.array([sample_time(f) - t0 for f in samples])
+        y = np.array([f.position - start for f in samples])
+        u = np.array([f.voltage for f in samples])
+        info = control.step_info(y / amplitude, T=t, yfinal=1.0, SettlingTimeThreshold=0.02)
+        period = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+        return cls(node, amplitude, float(info["Overshoot"]), float(info["SettlingTime"]),
+                   float(np.max(np.abs(u))), period * sum(f.saturated for f in samples),
+                   t.tolist(), y.tolist(), u.tolist())
+
+
+class Session:
+    """One supervisor session.
+
+    Parameters
+    ----------
+    connection : Connection
+        Bus and clock.
+    paths : DataPaths
+        Profile, route store and log folder.
+    say : callable
+        Where one-line progress messages go (the CLI prints them).
+    """
+
+    def __init__(self, connection: Connection, paths: DataPaths,
+                 say: Callable[[str], None] = lambda text: None) -> None:
+        self.connection = connection
+        self.clock = connection.clock
+        self.paths = paths
+        self.say = say
+        self.log = SessionLog(paths.logs, connection.description)
+        self.profile = Profile.load_or_empty(paths.profile)
+        self.log.profile(self.profile.to_json())
+        self.supervisor = Supervisor(self, self.clock.now, self._on_change)
+        self.drives = DriveGroup(connection, host_state=lambda: int(self.supervisor.state))
+        self.drives.frame_hooks.append(self._log_frame)
+        self.drives.feedback_hooks.append(self._log_joint)
+        self.verified_gains: set[NodeId] = set()
+        self.discovered = False
+        self._limits: dict[NodeId, JointLimits] = {}
+        self._pending_setpoints: dict[NodeId, SetPoint] = {}
+
+    # -- lifecycle ---------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Find the drives and check their protocol; read what identification needs."""
+        self.drives.discover()
+        for node in self.drives.nodes:
+            read = self.drives.read_param
+            self._limits[node] = JointLimits(
+                quantum_deg=360.0 / read(node, "counts_per_rev"),
+                v_max=read(node, "voltage_limit"), loop_hz=read(node, "loop_rate"),
+                min_deg=read(node, "position_min"), max_deg=read(node, "position_max"))
+        self.discovered = True
+        self.note("info", f"drives {list(self.drives.nodes)} found on "
+                          f"{self.connection.description}")
+
+    def close(self) -> Path:
+        """Leave the drives disabled, finish the log (idempotent); return the log's path."""
+        try:
+            if self.discovered and self.drives.health_problem() is None:
+                self.drives.bring_to(self.drives.nodes, PowerState.DISABLED)
+        except DriveError as exc:
+            self.note("warning", f"could not disable the drives: {exc}")
+        return self.log.close()
+
+    def __enter__(self) -> Session:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def note(self, level: str, text: str) -> None:
+        """Log a line and tell the operator."""
+        self.log.line(self.clock.now(), level, text)
+        self.say(text)
+
+    # -- supervisor facts --------------------------------------------------------------------
+
+    def models_missing(self) -> str | None:
+        """Return which joints have no identified model, or None."""
+        missing = [n for n in self.drives.nodes if self.profile.model(n) is None]
+        return f"no identified model for joint(s) {missing}" if missing else None
+
+    def drives_not_ready(self) -> str | None:
+        """Return why the drives cannot move now, or None."""
+        if not self.discovered:
+            return "drives not discovered yet"
+        return self.drives.health_problem()
+
+    def gains_not_verified(self) -> str | None:
+        """Return which joints lack gains downloaded and read back this session, or None."""
+        missing = [n for n in self.drives.nodes if n not in self.verified_gains]
+        return f"no verified gains on drive(s) {missing}" if missing else None
+
+    def route_missing(self) -> str | None:
+        """Return why there is no route to play back, or None."""
+        return "no route taught or selected"
+
+    def drives_faulted(self) -> str | None:
+        """Return which drive still has a fault, or None."""
+        return self.drives.health_problem()
+
+    # -- the loop ----------------------------------------------------------------------------
+
+    def run(self, step: Callable[[float], bool], timeout: float = PHASE_TIMEOUT) -> None:
+        """Run the host cycle until ``step(now)`` returns True.
+
+        Raises
+        ------
+        PhaseError
+            When the drives become unhealthy; the supervisor is then in FAULT.
+        """
+        def cycle_done() -> bool:
+            problem = self.drives.health_problem()
+            if problem is not None:
+                self.supervisor.fault(problem)
+                self.note("error", f"{problem}: stopping")
+                raise PhaseError(problem)
+            finished = step(self.clock.now())
+            self._send_changed_setpoints()
+            return finished
+
+        self.drives.run_until(cycle_done, timeout, f"{self.supervisor.state.name} to finish")
+
+    def _send_changed_setpoints(self) -> None:
+        if self.drives.streaming:
+            return  # the cycle sends them all
+        for node, setpoint in self._pending_setpoints.items():
+            client = self.drives.clients[node]
+            if client.setpoint != setpoint:
+                client.setpoint = setpoint
+                self.drives.send(self.drives.setpoint_frame(node, setpoint))
+
+    # -- IDENTIFY ----------------------------------------------------------------------------
+
+    def identify(self, plans: Iterable[JointPlan] | None = None) -> dict[NodeId, FitResult]:
+        """Run the identification and store the models in the profile.
+
+        Raises
+        ------
+        IdentificationError
+            If a fit is refused; the profile is left as it was.
+        PhaseError
+            If a drive fails during the run; the profile is left as it was.
+        """
+        plans = tuple(plans) if plans is not None else paper_plan(self.drives.nodes)
+        self.supervisor.identify(f"identify joints {[p.node_id for p in plans]}")
+        for plan in plans:
+            self.drives.write_params(plan.node_id, {
+                "kp": plan.p_gain, "ki": 0.0, "kd": 0.0, "setpoint_weight_p": 1.0,
+                "setpoint_weight_d": 0.0, "derivative_filter": 0.0})
+        nodes = [p.node_id for p in plans]
+        self.drives.bring_to(nodes, PowerState.ENABLED, DriveMode.POSITION)
+        self.verified_gains.difference_update(nodes)
+        start = {n: self._position(n) for n in nodes}
+        run = Identification(plans, {n: self._limits[n] for n in nodes}, start,
+                             self.clock.now())
+        self.drives.feedback_hooks.append(run.observe)
+        try:
+            self.run(lambda now: self._identify_step(run, now))
+        except IdentificationError as exc:
+            self.supervisor.finish(f"identification failed: {exc}")
+            raise
+        finally:
+            self.drives.feedback_hooks.remove(run.observe)
+            self._pending_setpoints = {}
+        self.drives.bring_to(nodes, PowerState.READY)
+        results = run.fit()
+        for node, result in results.items():
+            self.log.record("/identify/fit", "armreg.IdentificationFit",
+                            "Least-squares model of one joint over all its steps, per-step "
+                            "estimates and the paper's formula estimate.",
+                            self.clock.now(), {"node_id": node, **fit_record(result)})
+        refused = {n: r.refusal for n, r in results.items() if r.refusal is not None}
+        if refused:
+            reason = "; ".join(f"joint {n}: {why}" for n, why in refused.items())
+            self.supervisor.finish(f"identification refused: {reason}")
+            raise IdentificationError(f"identification refused: {reason}")
+        profile = self.profile
+        for node, result in results.items():
+            profile = profile.with_model(node, {**model_values(result), "provenance": {
+                "session": self.log.session_id, "date": _today(),
+                "worst_nrmse_pct": result.worst_nrmse_pct, "steps": len(result.per_step),
+                "plan": next(vars_of(p) for p in plans if p.node_id == node)}})
+        profile.save(self.paths.profile)
+        self.profile = profile
+        self.log.profile(profile.to_json())
+        self.supervisor.finish("identification done, models stored")
+        return results
+
+    def _identify_step(self, run: Identification, now: float) -> bool:
+        for step in run.step(now):
+            self._log_step(step, now)
+        self._pending_setpoints = run.setpoints()
+        return run.done
+
+    def _log_step(self, step: RecordedStep, now: float) -> None:
+        r = step.response
+        self.log.record("/identify/step", "armreg.IdentificationStep",
+                        "One P-controlled step response of a joint, as recorded.", now, {
+                            "node_id": step.node_id, "index": step.index,
+                            "start_setpoint_deg": step.start_setpoint,
+                            "setpoint_deg": step.setpoint, "start_angle_deg": step.start_angle,
+                            "step_deg": r.step_deg, "p_gain": r.p_gain,
+                            "t": r.t.tolist(), "y": r.y.tolist()})
+
+    def _position(self, node: NodeId) -> float:
+        feedback = self.drives.clients[node].feedback
+        if feedback is None:
+            raise DriveError(f"no feedback from drive {node}")
+        return feedback.position
+
+    # -- DESIGN ------------------------------------------------------------------------------
+
+    def design(self, spec: DesignSpec | None = None,
+               paper_gains: bool = False) -> dict[NodeId, PidDesign]:
+        """Design (or take the paper's eq. 9) gains, verify, download and read them back.
+
+        Raises
+        ------
+        DesignError
+            If a design is impossible or fails its verification; nothing is downloaded.
+        """
+        spec = spec or DesignSpec()
+        source = "paper eq. 9" if paper_gains else "pole placement"
+        self.supervisor.design(f"{source} gains, POT {spec.pot:.1%}, ts {spec.ts:g} s, "
+                               f"b = {spec.b_multiplier:g} zd wd, {spec.loop_hz:g} Hz")
+        designs: dict[NodeId, PidDesign] = {}
+        try:
+            for node in self.drives.nodes:
+                designs[node] = self._design_joint(node, spec, paper_gains)
+        except DesignError as exc:
+            self.supervisor.finish(f"design refused: {exc}")
+            raise
+        self.drives.bring_to(self.drives.nodes, PowerState.READY)
+        profile = self.profile
+        for node, design in designs.items():
+            model = self.profile.model(node) or {}
+            self.drives.write_params(node, drive_parameters(design, model))
+            self.verified_gains.add(node)
+            record = {**drive_parameters(design, model), "source": source,
+                      "spec": vars_of(spec), "verification": verification_record(design),
+                      "provenance": {"session": self.log.session_id, "date": _today()}}
+            profile = profile.with_gains(node, record)
+            self.log.record("/design", "armreg.Design",
+                            "Gains of one joint, their spec and their verification on the "
+                            "discrete loop the drive runs.", self.clock.now(),
+                            {"node_id": node, **record})
+        profile.save(self.paths.profile)
+        self.profile = profile
+        self.log.profile(profile.to_json())
+        self.supervisor.finish(f"{source} gains verified and downloaded (read back)")
+        return designs
+
+    def _design_joint(self, node: NodeId, spec: DesignSpec, paper_gains: bool) -> PidDesign:
+        model = self.profile.model(node)
+        if model is None:
+            raise DesignError(f"joint {node}: no model")
+        spec = replace(spec, v_limit=min(spec.v_limit, self._limits[node].v_max))
+        quantum = self._limits[node].quantum_deg
+        try:
+            if not paper_gains:
+                return design_pid(model["K"], model["a"], spec, quantum)
+            gains = replace(PAPER_EQ9_GAINS[node], loop_hz=spec.loop_hz, v_limit=spec.v_limit)
+            return PidDesign(**vars(gains),
+                             verification=verify_pid(model["K"], model["a"], gains, spec,
+                                                     quantum))
+        except DesignError as exc:
+            raise DesignError(f"joint {node}: {exc}") from None
+
+    def step_test(self, node: NodeId, amplitude_deg: float,
+                  duration_s: float = 1.0) -> StepCheck:
+        """Step one joint under its downloaded gains and measure the response on the arm.
+
+        The joint steps from where it is by ``amplitude_deg`` and is brought back afterwards;
+        the figures come from its feedback frames (python-control's step_info on the data).
+        """
+        if node not in self.verified_gains:
+            raise DriveError(f"drive {node} has no verified gains: run design first")
+        self.drives.bring_to([node], PowerState.ENABLED, DriveMode.POSITION)
+        start = self._position(node)
+        samples: list[Feedback] = []
+
+        def record(n: NodeId, feedback: Feedback) -> None:
+            if n == node:
+                samples.append(feedback)
+
+        self.drives.feedback_hooks.append(record)
+        sent = self.clock.now()
+        feedback = self.drives.clients[node].feedback
+        assert feedback is not None  # _position read it
+        t0 = first_tick_after(sent, sample_time(feedback), self._limits[node].loop_hz,
+                              len(self.drives.nodes))
+        self._pending_setpoints = {node: SetPoint(start + amplitude_deg)}
+        try:
+            self.run(lambda now: now - t0 >= duration_s)
+            self._pending_setpoints = {node: SetPoint(start)}
+            self.run(lambda now: now - t0 >= 2 * duration_s)
+        finally:
+            self.drives.feedback_hooks.remove(record)
+            self._pending_setpoints = {}
+        self.drives.bring_to([node], PowerState.READY)
+        out = [f for f in samples if t0 <= sample_time(f) <= t0 + duration_s]
+        return StepCheck.measure(node, amplitude_deg, start, t0, out)
+
+    def load_gains(self) -> None:
+        """Download the profile's gains to the drives and read them back."""
+        missing = [n for n in self.drives.nodes if self.profile.gains(n) is None]
+        if missing:
+            raise DriveError(f"the profile has no gains for joint(s) {missing}: run design")
+        self.drives.bring_to(self.drives.nodes, PowerState.READY)
+        for node in self.drives.nodes:
+            gains = self.profile.gains(node) or {}
+            self.drives.write_params(node, {k: gains[k] for k in GAIN_KEYS})
+            self.verified_gains.add(node)
+        self.note("info", "gains from the profile downloaded and read back")
+
+    # -- logging hooks -----------------------------------------------------------------------
+
+    def _on_change(self, change: StateChange) -> None:
+        self.log.state_change(change.time, change.source.name, change.dest.name,
+                              change.trigger, change.reason)
+        self.say(f"{change.source.name} -> {change.dest.name}: {change.reason}")
+
+    def _log_frame(self, msg: can.Message, tx: bool) -> None:
+        self.log.frame(msg, tx, self.clock.now())
+
+    def _log_joint(self, node: NodeId, feedback: Feedback) -> None:
+        client = self.drives.clients[node]
+        setpoint = client.setpoint.position if client.setpoint is not None else None
+        self.log.joint_state(feedback.t, {
+            "node_id": node, "position_deg": feedback.position, "setpoint_deg": setpoint,
+            "error_deg": None if setpoint is None else setpoint - feedback.position,
+            "velocity_dps": feedback.velocity, "voltage": feedback.voltage,
+            "saturated": feedback.saturated,
+            "power_state": client.state.name if client.state is not None else None,
+            "mode": client.mode.name if client.mode is not None else None})
+
+    @property
+    def state(self) -> SupervisorState:
+        """The supervisor's state."""
+        return self.supervisor.state
+
+
+#: The controlled stop brakes with u = -g v: g puts the braking pole at this multiple of the
+#: joint's own pole a, fast but well inside the drive's velocity-estimate bandwidth.
+BRAKING_POLE_RATIO = 3.0
+
+
+def drive_parameters(design: PidGains, model: dict[str, Any]) -> dict[str, float]:
+    """Return the drive parameters of a design (and the braking gain from the model)."""
+    stop_gain = min(max(BRAKING_POLE_RATIO * model.get("a", 0.0) / model.get("K", 1.0), 0.01),
+                    10.0)
+    values = {"loop_rate": design.loop_hz, "kp": design.kp, "ki": design.ki, "kd": design.kd,
+              "setpoint_weight_p": design.beta, "setpoint_weight_d": design.gamma,
+              "derivative_filter": design.tf, "stop_gain": stop_gain}
+    return {k: values[k] for k in GAIN_KEYS}
+
+
+def verification_record(design: PidDesign) -> dict[str, Any]:
+    """Return a design's verification as a JSON-ready record (complex poles as pairs)."""
+    record = vars_of(design.verification)
+    for key in ("poles_z", "poles_s"):
+        record[key] = [[p.real, p.imag] for p in getattr(design.verification, key)]
+    return record
+
+
+def model_values(result: FitResult) -> dict[str, float]:
+    """Return the model of a fit as profile values."""
+    model = result.require()
+    return {"K": model.K, "a": model.a, "coulomb": model.coulomb, "K_std": model.K_std,
+            "a_std": model.a_std, "coulomb_std": model.coulomb_std}
+
+
+def fit_record(result: FitResult) -> dict[str, Any]:
+    """Return a fit as a JSON-ready record (model, per-step estimates, formula estimate)."""
+    formula = result.formula
+    return {
+        "model": model_values(result) if result.ok else None,
+        "refusal": result.refusal,
+        "worst_nrmse_pct": result.worst_nrmse_pct if result.per_step else None,
+        "per_step": [vars_of(s) for s in result.per_step],
+        "formula": vars_of(formula) if formula is not None else None,
+    }
+
+
+def vars_of(record: Any) -> dict[str, Any]:
+    """Return a dataclass's fields as a JSON-ready dict (tuples as lists, NaN as None)."""
+    out: dict[str, Any] = {}
+    for key, value in vars(record).items():
+        if isinstance(value, float) and value != value:
+            out[key] = None
+        elif isinstance(value, tuple):
+            out[key] = list(value)
+        else:
+            out[key] = value
+    return out
+
+
+def _today() -> str:
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")

@@ -1,0 +1,128 @@
+"""The supervisor's MCAP session log: frames, states, joints, identification, designs, log lines.
+
+Topics and schemas are defined here once; docs/log-format.md describes them. Every channel is
+JSON with a titled JSON schema; the log lines use the well-known ``foxglove.Log`` schema.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import socket
+from pathlib import Path
+from typing import Any
+
+import can
+
+from armreg_embedded import __version__, protocol
+from armreg_embedded.mcap_log import McapLog
+
+_NUMBER = {"type": "number"}
+_INTEGER = {"type": "integer"}
+_STRING = {"type": "string"}
+
+
+def _object(title: str, description: str, properties: dict[str, Any]) -> dict[str, Any]:
+    return {"title": title, "description": description, "type": "object",
+            "properties": properties, "required": sorted(properties)}
+
+
+CAN_FRAME = _object("armreg.CanFrame", "One raw CAN frame as it crossed the host's bus.", {
+    "timestamp": _NUMBER, "id": _INTEGER, "extended": {"type": "boolean"},
+    "remote": {"type": "boolean"}, "error": {"type": "boolean"}, "dlc": _INTEGER,
+    "data": {"type": "array", "items": _INTEGER}, "direction": {"enum": ["rx", "tx"]},
+})
+STATE_CHANGE = _object("armreg.SupervisorStateChange", "A supervisor transition and why.", {
+    "source": _STRING, "dest": _STRING, "trigger": _STRING, "reason": _STRING,
+})
+JOINT_STATE = _object("armreg.JointState", "A joint as the host sees it, per feedback frame.", {
+    "node_id": _INTEGER, "position_deg": _NUMBER, "setpoint_deg": {"type": ["number", "null"]},
+    "error_deg": {"type": ["number", "null"]}, "velocity_dps": _NUMBER, "voltage": _NUMBER,
+    "saturated": {"type": "boolean"}, "power_state": {"type": ["string", "null"]},
+    "mode": {"type": ["string", "null"]},
+})
+FREE_FORM = {"type": "object"}
+LOG_LINE = {
+    "title": "foxglove.Log", "type": "object",
+    "properties": {
+        "timestamp": {"type": "object", "properties": {"sec": _INTEGER, "nsec": _INTEGER},
+                      "required": ["sec", "nsec"]},
+        "level": {"type": "integer", "minimum": 0, "maximum": 5}, "message": _STRING,
+        "name": _STRING, "file": _STRING, "line": _INTEGER,
+    },
+    "required": ["timestamp", "level", "message", "name", "file", "line"],
+}
+LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
+
+
+def record_schema(title: str, description: str) -> dict[str, Any]:
+    """Return the schema of a structured record channel (identification, fits, designs)."""
+    return {"title": title, "description": description, "type": "object"}
+
+
+class SessionLog:
+    """One supervisor session written to ``<log_dir>/<session id>.mcap``.
+
+    Parameters
+    ----------
+    log_dir : Path
+        Folder of the session logs.
+    bus : str
+        Where the host talks (for the metadata).
+    """
+
+    def __init__(self, log_dir: Path, bus: str) -> None:
+        started = datetime.datetime.now(datetime.UTC)
+        self.session_id = started.strftime("%Y%m%dT%H%M%S.%fZ")
+        self.started = started.isoformat()
+        self.mcap = McapLog(log_dir / f"armreg-{self.session_id}.mcap", profile="armreg")
+        self.mcap.metadata("armreg", {
+            "session": self.session_id, "started": self.started,
+            "software_version": __version__, "dbc_sha256": protocol.dbc_sha256(),
+            "protocol_version": str(protocol.protocol_version()), "bus": bus,
+            "host": socket.gethostname(),
+        })
+        self.mcap.attachment("armreg.dbc", "text/x-dbc", protocol.dbc_text().encode("utf-8"))
+
+    @property
+    def path(self) -> Path:
+        """Final path of the log."""
+        return self.mcap.path
+
+    def frame(self, msg: can.Message, tx: bool, now: float) -> None:
+        """Log a raw CAN frame (log time: now; publish time: the frame's time stamp)."""
+        self.mcap.write("/can/tx" if tx else "/can/rx", CAN_FRAME, now, {
+            "timestamp": msg.timestamp, "id": msg.arbitration_id, "extended": msg.is_extended_id,
+            "remote": msg.is_remote_frame, "error": msg.is_error_frame, "dlc": msg.dlc,
+            "data": list(msg.data), "direction": "tx" if tx else "rx",
+        }, publish_seconds=msg.timestamp)
+
+    def state_change(self, now: float, source: str, dest: str, trigger: str,
+                     reason: str) -> None:
+        """Log a supervisor transition."""
+        self.mcap.write("/supervisor/state", STATE_CHANGE, now, {
+            "source": source, "dest": dest, "trigger": trigger, "reason": reason})
+
+    def joint_state(self, now: float, message: dict[str, Any]) -> None:
+        """Log one joint state (an ``armreg.JointState``)."""
+        self.mcap.write(f"/joint/{message['node_id']}/state", JOINT_STATE, now, message)
+
+    def record(self, topic: str, title: str, description: str, now: float,
+               message: dict[str, Any]) -> None:
+        """Log a structured record (identification step, fit, design, route …)."""
+        self.mcap.write(topic, record_schema(title, description), now, message)
+
+    def line(self, now: float, level: str, text: str, name: str = "armreg") -> None:
+        """Log a line as ``foxglove.Log`` (levels debug, info, warning, error, fatal)."""
+        stamp = self.mcap.stamp(now)
+        self.mcap.write("/log", LOG_LINE, now, {
+            "timestamp": {"sec": stamp // 1_000_000_000, "nsec": stamp % 1_000_000_000},
+            "level": LEVELS[level], "message": text, "name": name, "file": "", "line": 0})
+
+    def profile(self, profile: dict[str, Any]) -> None:
+        """Record the profile in force as metadata."""
+        self.mcap.metadata("profile", {"json": json.dumps(profile, sort_keys=True)})
+
+    def close(self) -> Path:
+        """Finish the log (idempotent); return its path."""
+        return self.mcap.close()
