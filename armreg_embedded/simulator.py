@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 from armreg_embedded.connection import Connection
@@ -11,10 +12,15 @@ from firmware_sim.plant import load_plant
 
 
 class _VirtualTime:
-    """The simulator's virtual clock: waiting for a time runs the arm up to it."""
+    """The simulator's virtual clock: waiting for a time runs the arm up to it.
 
-    def __init__(self, sim: EmbeddedSimulator) -> None:
+    Paced, it also keeps virtual time from running ahead of the wall clock (``--realtime``).
+    """
+
+    def __init__(self, sim: EmbeddedSimulator, paced: bool) -> None:
         self._sim = sim
+        self._paced = paced
+        self._wall_start = time.monotonic()
 
     def now(self) -> float:
         """Return virtual time, s."""
@@ -23,13 +29,17 @@ class _VirtualTime:
     def wait_until(self, t: float) -> None:
         """Run drives, joints and bus up to t, s."""
         self._sim.advance_to(t)
+        if self._paced:
+            ahead = t - (time.monotonic() - self._wall_start)
+            if ahead > 0:
+                time.sleep(ahead)
 
 
 class EmbeddedConnection(Connection):
     """A connection to the embedded simulator; ``simulator`` exposes the ground truth."""
 
-    def __init__(self, sim: EmbeddedSimulator, description: str) -> None:
-        super().__init__(sim.host_bus, _VirtualTime(sim), description, simulated=True)
+    def __init__(self, sim: EmbeddedSimulator, description: str, paced: bool) -> None:
+        super().__init__(sim.host_bus, _VirtualTime(sim, paced), description, simulated=True)
         self.simulator = sim
 
     def close(self) -> None:
@@ -38,7 +48,8 @@ class EmbeddedConnection(Connection):
         self.simulator.shutdown()
 
 
-def open_embedded(plant: Path | None = None, hand: Path | None = None) -> EmbeddedConnection:
+def open_embedded(plant: Path | None = None, hand: Path | None = None,
+                  paced: bool = False) -> EmbeddedConnection:
     """Start the embedded simulated arm in virtual time.
 
     Parameters
@@ -47,9 +58,11 @@ def open_embedded(plant: Path | None = None, hand: Path | None = None) -> Embedd
         Plant file; the paper's arm with friction when None.
     hand : Path or None
         Hand route for lead-through; no hand when None.
+    paced : bool
+        Run no faster than real time.
     """
     config = load_plant(plant)
     route = HandRoute.from_csv(hand) if hand is not None else None
     sim = EmbeddedSimulator(config, route)
     where = f"embedded simulator ({config.source}, hand {hand or 'none'})"
-    return EmbeddedConnection(sim, where)
+    return EmbeddedConnection(sim, where, paced)

@@ -47,6 +47,7 @@ class DriveRack:
         self.drives = [DriveFirmware(j) for j in plant.joints]
         self.hand = Hand(hand_route, plant.hand) if hand_route is not None else None
         self.hand_started: float | None = None
+        self.unplugged: set[int] = set()
         self._next_tick = [0.0 for _ in self.drives]
 
     @property
@@ -58,8 +59,13 @@ class DriveRack:
         """Give a bus frame to every drive; return their answers."""
         answers: list[can.Message] = []
         for drive in self.drives:
-            answers.extend(drive.receive(msg, now))
+            if drive.node_id not in self.unplugged:
+                answers.extend(drive.receive(msg, now))
         return answers
+
+    def unplug(self, node_id: int) -> None:
+        """Cut a drive off the bus and its power (a cable pulled): it hears and says nothing."""
+        self.unplugged.add(node_id)
 
     def start_hand(self, now: float) -> None:
         """Let the hand grip the arm and start along its route now."""
@@ -77,6 +83,10 @@ class DriveRack:
             while self._next_tick[i] <= now:
                 t = self._next_tick[i]
                 joint = self.joints[i]
+                if drive.node_id in self.unplugged:
+                    joint.step(0.0, drive.loop_period)
+                    self._next_tick[i] = t + drive.loop_period
+                    continue
                 frames.extend(drive.tick(t, joint.encoder_counts))
                 if drive.state is PowerState.ENABLED and drive.mode is DriveMode.FREE:
                     self.start_hand(t)

@@ -1,0 +1,87 @@
+"""Plain-text tables for the operator: models, gains and tracking beside the paper's figures."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+from armreg_embedded.design import (
+    PAPER_EQ9_GAINS,
+    DesignSpec,
+    PidDesign,
+    paper_eq7_gains,
+    pole_placement_gains,
+)
+from armreg_embedded.fit import FitResult
+from armreg_embedded.typechecking import NodeId
+
+#: The paper's identified models, eq. 8: K [deg/s² per V], a [1/s].
+PAPER_EQ8_MODELS: dict[NodeId, tuple[float, float]] = {1: (189.0, 24.0), 2: (569.0, 36.0),
+                                                       3: (74.0, 14.0)}
+#: The paper's playback RMS error, Table 2, deg.
+PAPER_TABLE2_RMS: dict[NodeId, float] = {1: 0.81, 2: 0.92, 3: 0.34}
+
+
+def table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    """Format a table with right-aligned columns (floats to 4 significant digits)."""
+    def cell(value: object) -> str:
+        if isinstance(value, float):
+            return f"{value:.4g}"
+        return "–" if value is None else str(value)
+
+    cells = [[cell(v) for v in row] for row in rows]
+    widths = [max(len(h), *(len(r[i]) for r in cells)) for i, h in enumerate(header)]
+    lines = ["  ".join(h.rjust(w) for h, w in zip(header, widths, strict=True))]
+    lines.append("  ".join("-" * w for w in widths))
+    lines += ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in cells]
+    return "\n".join(lines)
+
+
+def models_table(fits: Mapping[NodeId, FitResult]) -> str:
+    """Tabulate the identified models: least squares (± 1 sigma), formula, paper eq. 8."""
+    rows: list[list[object]] = []
+    for node, fit in sorted(fits.items()):
+        model = fit.require()
+        formula = fit.formula
+        paper = PAPER_EQ8_MODELS.get(node)
+        rows.append([
+            node, f"{model.K:.1f} ± {model.K_std:.2g}", f"{model.a:.2f} ± {model.a_std:.2g}",
+            f"{model.coulomb:.3f}", f"{fit.worst_nrmse_pct:.2f}",
+            None if formula is None or not formula.available else f"{formula.K:.0f}",
+            None if formula is None or not formula.available else f"{formula.a:.1f}",
+            None if paper is None else f"{paper[0]:g}/(s(s+{paper[1]:g}))"])
+    return table(["joint", "K (LSQ)", "a (LSQ)", "coulomb V", "worst NRMSE %",
+                  "K (formula)", "a (formula)", "paper eq. 8"], rows)
+
+
+def formula_notes(fits: Mapping[NodeId, FitResult]) -> str:
+    """Say what the paper's formula method saw on each representative step."""
+    return "\n".join(f"  joint {n}: {fit.formula.method}: {fit.formula.note}"
+                     for n, fit in sorted(fits.items()) if fit.formula is not None)
+
+
+def gains_table(designs: Mapping[NodeId, PidDesign], models: Mapping[NodeId, tuple[float, float]],
+                spec: DesignSpec) -> str:
+    """Our discrete gains beside the continuous closed form, the paper's eq. 7 and eq. 9."""
+    rows: list[list[object]] = []
+    for node, design in sorted(designs.items()):
+        gain, a = models[node]
+        continuous = pole_placement_gains(gain, a, spec)
+        printed = paper_eq7_gains(gain, a, spec)
+        paper = PAPER_EQ9_GAINS.get(node)
+        rows.append([node, design.kp, design.ki, design.kd, design.beta, design.tf * 1e3,
+                     continuous.kp, continuous.ki, continuous.kd, printed.kp,
+                     None if paper is None else f"{paper.kp:g}/{paper.ki:g}/{paper.kd:g}"])
+    return table(["joint", "kp", "ki", "kd", "beta", "Tf ms", "kp (cont.)", "ki (cont.)",
+                  "kd (cont.)", "kp eq. 7 printed", "paper eq. 9 kp/ki/kd"], rows)
+
+
+def verification_table(designs: Mapping[NodeId, PidDesign]) -> str:
+    """Tabulate the python-control verification of each design on the discrete loop."""
+    rows: list[list[object]] = []
+    for node, design in sorted(designs.items()):
+        v = design.verification
+        rows.append([node, v.overshoot_pct, v.settling_time_s, v.gain_margin_db,
+                     v.phase_margin_deg, v.delay_margin_s * 1e3, v.max_linear_step_deg,
+                     v.noise_v_per_quantum, "yes" if v.meets_spec else "; ".join(v.failures)])
+    return table(["joint", "overshoot %", "ts 2% s", "GM dB", "PM deg", "delay margin ms",
+                  "max linear step deg", "V per count", "meets spec"], rows)

@@ -1,0 +1,1 @@
+"""Subcommands of the ``armreg`` command line, one module each (``add_subparser``)."""

@@ -1,0 +1,39 @@
+"""What the subcommands share: data and log folders, opening a session on the chosen bus."""
+
+from __future__ import annotations
+
+import argparse
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from armreg_embedded.connection import BusSelection, open_connection
+from armreg_embedded.session import DataPaths, Session
+
+DEFAULT_DATA = Path("armreg-data")
+
+
+def add_data_arguments(parser: argparse.ArgumentParser, default: Path = DEFAULT_DATA) -> None:
+    """Add ``--data DIR`` (profile and route store) and ``--log-dir DIR`` (session logs)."""
+    parser.add_argument("--data", type=Path, default=default,
+                        help=f"folder of the profile and the route store (default {default})")
+    parser.add_argument("--log-dir", type=Path,
+                        help="folder of the session logs (default DATA/sessions)")
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the bus selection and the data folders."""
+    BusSelection.add_arguments(parser)
+    add_data_arguments(parser)
+
+
+@contextmanager
+def open_session(args: argparse.Namespace) -> Iterator[Session]:
+    """Open the bus and a started session on it; close both afterwards."""
+    with open_connection(BusSelection.from_args(args)) as connection:
+        session = Session(connection, DataPaths.under(args.data, args.log_dir), print)
+        try:
+            session.start()
+            yield session
+        finally:
+            print(f"session log: {session.close()}")

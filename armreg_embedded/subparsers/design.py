@@ -1,0 +1,68 @@
+"""``armreg design``: pole-placement PID per joint, verified, downloaded and read back."""
+
+from __future__ import annotations
+
+import argparse
+
+from armreg_embedded.design import DesignSpec
+from armreg_embedded.report import gains_table, table, verification_table
+from armreg_embedded.session import Session
+from armreg_embedded.subparsers.common import add_bus_arguments, open_session
+
+#: Saturating step the design is also tried with, deg.
+LARGE_STEP = 30.0
+
+
+def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Register ``design``."""
+    parser = subparsers.add_parser(
+        "design", help="design, verify and download each joint's PID",
+        description="DESIGN: pole placement of (s+b)(s²+2 zd wd s+wd²) for the identified "
+                    "models in the profile, set-point weight for the overshoot spec, discrete "
+                    "at the drive's loop rate, verified with python-control, downloaded and "
+                    "read back.")
+    add_bus_arguments(parser)
+    parser.add_argument("--pot", type=float, default=DesignSpec.pot,
+                        help="percent overshoot as a fraction (default 0.05)")
+    parser.add_argument("--ts", type=float, default=DesignSpec.ts,
+                        help="settling time, s, 2 %% criterion (default 0.12)")
+    parser.add_argument("--b-multiplier", type=float, default=DesignSpec.b_multiplier,
+                        help="third pole b = this × zd wd (default 10)")
+    parser.add_argument("--loop-hz", type=float, default=DesignSpec.loop_hz,
+                        help="drive control-loop rate, Hz (default 1000)")
+    parser.add_argument("--paper-gains", action="store_true",
+                        help="download the paper's final gains (eq. 9) instead, for comparison")
+    parser.add_argument("--step-test", action="store_true",
+                        help="step every joint on the arm: inside the linear range and 30 deg")
+    parser.set_defaults(func=_do_design)
+
+
+def spec_from(args: argparse.Namespace) -> DesignSpec:
+    """Return the design spec of the command line."""
+    return DesignSpec(pot=args.pot, ts=args.ts, b_multiplier=args.b_multiplier,
+                      loop_hz=args.loop_hz)
+
+
+def design_and_report(session: Session, spec: DesignSpec, paper_gains: bool,
+                      step_test: bool) -> None:
+    """Design, print the gains beside the paper's and the verification, step-test on request."""
+    designs = session.design(spec, paper_gains)
+    models = {n: (m["K"], m["a"]) for n in designs if (m := session.profile.model(n))}
+    print(gains_table(designs, models, spec))
+    print(verification_table(designs))
+    if not step_test:
+        return
+    rows = []
+    for node, design in sorted(designs.items()):
+        for amplitude in (0.75 * design.verification.max_linear_step_deg, LARGE_STEP):
+            check = session.step_test(node, amplitude)
+            rows.append([node, amplitude, check.overshoot_pct, check.settling_time_s,
+                         check.peak_volts, check.saturated_s * 1e3])
+    print("steps on the arm:")
+    print(table(["joint", "step deg", "overshoot %", "ts 2% s", "peak V", "saturated ms"], rows))
+
+
+def _do_design(args: argparse.Namespace) -> int:
+    with open_session(args) as session:
+        design_and_report(session, spec_from(args), args.paper_gains, args.step_test)
+    return 0
