@@ -499,7 +499,7 @@ def design_pid(
     def gap(alpha: float) -> float:
         return _place(plant, spec, alpha)[1] - z4_target
 
-    lo, hi = 0.0, 1.0 - 1e-9  # alpha: no filter ... an infinitely slow one
+    lo, hi = 0.0, 1.0 - 1e-6  # alpha: no filter ... a very slow one (at 1 the solve is singular)
     if not gap(lo) < 0.0 < gap(hi):
         raise DesignError(
             f"filter pole {spec.filter_ratio:g}·b not placeable at {spec.loop_hz:g} Hz: "

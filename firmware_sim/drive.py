@@ -60,8 +60,7 @@ class _SetPoint:
 
 @dataclass
 class _LoopState:
-    """Controller memory: integrator, filtered derivative, last derivative input, and the
-    position the loop started from (the origin of the set-point weighting)."""
+    """Controller memory, and the position the loop started from (set-point weight origin)."""
 
     integral: float = 0.0
     derivative: float = 0.0

@@ -83,15 +83,14 @@ class DriveRack:
             while self._next_tick[i] <= now:
                 t = self._next_tick[i]
                 joint = self.joints[i]
-                if drive.node_id in self.unplugged:
-                    joint.step(0.0, drive.loop_period)
-                    self._next_tick[i] = t + drive.loop_period
-                    continue
-                frames.extend(drive.tick(t, joint.encoder_counts))
-                if drive.state is PowerState.ENABLED and drive.mode is DriveMode.FREE:
-                    self.start_hand(t)
+                output = 0.0  # an unplugged drive has no power
+                if drive.node_id not in self.unplugged:
+                    frames.extend(drive.tick(t, joint.encoder_counts))
+                    if drive.state is PowerState.ENABLED and drive.mode is DriveMode.FREE:
+                        self.start_hand(t)
+                    output = drive.output_volts
                 period = drive.loop_period
-                joint.step(drive.output_volts, period, self._push(i, t, joint))
+                joint.step(output, period, self._push(i, t, joint))
                 self._next_tick[i] = t + period
         return frames
 

@@ -128,7 +128,7 @@ def test_unknown_command_value_is_rejected() -> None:
 def test_random_garbage_never_raises() -> None:
     rng = random.Random(7)
     checker = FrameChecker(ALL_IDS)
-    ids = sorted(ALL_IDS) + [0x7FF, 0x123]
+    ids = [*sorted(ALL_IDS), 0x7FF, 0x123]
     for _ in range(3000):
         dlc = rng.randint(0, 8)
         msg = can.Message(arbitration_id=rng.choice(ids), is_extended_id=False,

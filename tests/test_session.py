@@ -1,0 +1,208 @@
+"""IDLE→IDENTIFY→DESIGN end to end on the embedded simulator, through CAN frames only."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Iterator
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import pytest
+
+from armreg_embedded.cli import main
+from armreg_embedded.design import DesignSpec, PidDesign
+from armreg_embedded.fit import FitResult
+from armreg_embedded.identify import IdentificationError, paper_plan
+from armreg_embedded.profile import Profile, ProfileError
+from armreg_embedded.session import DataPaths, PhaseError, Session, StepCheck
+from armreg_embedded.simulator import EmbeddedConnection, open_embedded
+from armreg_embedded.supervisor import SupervisorState, TransitionRefused
+from firmware_sim.plant import load_plant
+
+PLANTS = Path(__file__).parent / "data" / "plants"
+#: P gains each test plant is identified with (chosen for the plant, as an integrator would).
+PLANT_P_GAINS = {"light": (0.2, 0.2, 0.25), "heavy": (0.5, 0.5, 0.6), "geared": (0.3, 0.5, 0.6)}
+
+
+@dataclass
+class Identified:
+    root: Path
+    fits: dict[int, FitResult]
+    designs: dict[int, PidDesign]
+    steps: list[StepCheck]
+    states: list[SupervisorState]
+
+
+@pytest.fixture(scope="module")
+def identified(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Identified]:
+    """One full IDLE→IDENTIFY→DESIGN session on the default arm, with step tests."""
+    root = tmp_path_factory.mktemp("default")
+    with open_embedded() as connection, Session(connection, DataPaths.under(root)) as session:
+        session.start()
+        fits = session.identify()
+        designs = session.design()
+        steps = []
+        for node, design in designs.items():
+            linear = 0.75 * design.verification.max_linear_step_deg
+            steps += [session.step_test(node, linear), session.step_test(node, 30.0)]
+        states = [c.dest for c in session.supervisor.history]
+    yield Identified(root, fits, designs, steps, states)
+
+
+def test_default_arm_identified_within_3_percent(identified: Identified) -> None:
+    for joint in load_plant().joints:
+        model = identified.fits[joint.node_id].require()
+        assert model.K == pytest.approx(joint.K, rel=0.03), joint.node_id
+        assert model.a == pytest.approx(joint.a, rel=0.03), joint.node_id
+        assert model.coulomb == pytest.approx(joint.coulomb, rel=0.2)
+        formula = identified.fits[joint.node_id].formula
+        assert formula is not None and "no overshoot" in formula.note  # overdamped, honestly
+
+
+def test_session_went_through_identify_and_design(identified: Identified) -> None:
+    assert identified.states[:4] == [SupervisorState.IDENTIFY, SupervisorState.IDLE,
+                                     SupervisorState.DESIGN, SupervisorState.IDLE]
+    profile = Profile.load(identified.root / "profile.json")
+    for node in (1, 2, 3):
+        gains = profile.gains(node)
+        model = profile.model(node)
+        assert gains is not None and model is not None
+        assert gains["kp"] == pytest.approx(identified.designs[node].kp)
+        assert gains["verification"]["overshoot_pct"] <= 5.5
+        assert model["provenance"]["steps"] == 20  # 10 amplitudes, out and back
+    logs = list((identified.root / "sessions").glob("*.mcap"))
+    assert len(logs) == 1 and not list((identified.root / "sessions").glob("*.active"))
+
+
+def test_designed_loop_meets_the_spec_on_the_arm(identified: Identified) -> None:
+    linear = [s for s in identified.steps if s.amplitude_deg < 30.0]
+    assert len(linear) == 3
+    for step in linear:
+        assert step.overshoot_pct <= 5.5, step.node_id
+        assert step.settling_time_s <= 0.13, step.node_id
+        assert step.saturated_s == 0.0 and step.peak_volts < 48.0
+
+
+def test_large_steps_saturate_and_still_settle(identified: Identified) -> None:
+    for step in (s for s in identified.steps if s.amplitude_deg == 30.0):
+        # Saturation slows the step (it moves at most at full voltage) but anti-windup keeps
+        # the overshoot below the linear design's.
+        assert step.saturated_s > 0.0 and step.peak_volts == pytest.approx(48.0)
+        assert step.overshoot_pct < 5.0
+        assert 0.13 < step.settling_time_s < 0.5
+
+
+@pytest.mark.parametrize("name", sorted(PLANT_P_GAINS))
+def test_other_arms_identified_within_3_percent(name: str, tmp_path: Path) -> None:
+    plant_file = PLANTS / f"{name}.toml"
+    plant = load_plant(plant_file)
+    with open_embedded(plant_file) as connection, \
+            Session(connection, DataPaths.under(tmp_path)) as session:
+        session.start()
+        plans = [replace(p, p_gain=g) for p, g in zip(paper_plan((1, 2, 3)),
+                                                        PLANT_P_GAINS[name], strict=True)]
+        fits = session.identify(plans)
+    for joint in plant.joints:
+        model = fits[joint.node_id].require()
+        assert model.K == pytest.approx(joint.K, rel=0.03), (name, joint.node_id)
+        assert model.a == pytest.approx(joint.a, rel=0.03), (name, joint.node_id)
+
+
+def test_out_of_order_triggers_are_refused_with_their_reason(tmp_path: Path) -> None:
+    with open_embedded() as connection, Session(connection, DataPaths.under(tmp_path)) as s:
+        with pytest.raises(TransitionRefused, match="drives not discovered"):
+            s.identify()
+        s.start()
+        with pytest.raises(TransitionRefused, match=r"no identified model for joint\(s\) \[1, 2, 3\]"):
+            s.design()
+        with pytest.raises(TransitionRefused, match="no verified gains"):
+            s.supervisor.playback("operator asked")
+        assert s.state is SupervisorState.IDLE
+        assert not (tmp_path / "profile.json").exists()
+
+
+def test_drive_lost_mid_identification_faults_and_keeps_the_profile(
+        identified: Identified, tmp_path: Path) -> None:
+    shutil.copy(identified.root / "profile.json", tmp_path / "profile.json")
+    before = (tmp_path / "profile.json").read_bytes()
+    with open_embedded() as connection, Session(connection, DataPaths.under(tmp_path)) as s:
+        assert isinstance(connection, EmbeddedConnection)
+        s.start()
+        rack = connection.simulator.rack
+        pull_at = connection.clock.now() + 3.0
+        s.drives.feedback_hooks.append(
+            lambda node, feedback: rack.unplug(2) if feedback.t > pull_at else None)
+        with pytest.raises(PhaseError, match="drive 2 missed 3 heartbeats"):
+            s.identify()
+        assert s.state is SupervisorState.FAULT
+        assert "drive 2 missed 3 heartbeats" in s.supervisor.history[-1].reason
+        # Three status periods (50 ms) after the drive fell silent, and not much later.
+        assert connection.clock.now() - pull_at < 0.2
+    assert (tmp_path / "profile.json").read_bytes() == before
+
+
+def test_a_blocked_joint_is_refused_and_changes_nothing(tmp_path: Path) -> None:
+    with open_embedded() as connection, Session(connection, DataPaths.under(tmp_path)) as s:
+        assert isinstance(connection, EmbeddedConnection)
+        connection.simulator.rack.joints[2].blocked = True
+        s.start()
+        plans = [replace(p, steps_deg=(5.0, 10.0)) for p in paper_plan((1, 2, 3))]
+        with pytest.raises(IdentificationError, match="joint 3"):
+            s.identify(plans)
+        assert s.state is SupervisorState.IDLE
+        assert "identification refused" in s.supervisor.history[-1].reason
+    assert not (tmp_path / "profile.json").exists()
+
+
+def test_cli_identify_then_design_from_the_stored_profile(tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]) -> None:
+    plant = str(PLANTS / "light.toml")
+    gains = ",".join(f"{n}={g}" for n, g in enumerate(PLANT_P_GAINS["light"], start=1))
+    assert main(["identify", "--plant", plant, "--p-gain", gains, "--data", str(tmp_path)]) == 0
+    identified = capsys.readouterr().out
+    assert "IDENTIFY -> IDLE" in identified
+    before = json.loads((tmp_path / "profile.json").read_text())
+    # A new process-like run: design reads the models from the profile, no identification.
+    assert main(["design", "--plant", plant, "--data", str(tmp_path)]) == 0
+    designed = capsys.readouterr().out
+    assert "IDENTIFY" not in designed and "DESIGN -> IDLE" in designed
+    after = json.loads((tmp_path / "profile.json").read_text())
+    for node in ("1", "2", "3"):
+        assert after["joints"][node]["model"] == before["joints"][node]["model"]
+        assert after["joints"][node]["gains"]["kp"] > 0
+
+
+def test_cli_errors_are_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "profile.json").write_text("{ not json")
+    assert main(["design", "--data", str(tmp_path)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and "not JSON" in err and "\n" not in err
+    assert (tmp_path / "profile.json").read_text() == "{ not json"
+    assert main(["identify", "--interface", "no-such-bus", "--channel", "x"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: cannot open bus 'no-such-bus'") and "\n" not in err
+    assert main(["design", "--plant", str(PLANTS / "light.toml"), "--data", str(tmp_path / "new"),
+                 "--ts", "0.01"]) == 1
+    assert capsys.readouterr().err.startswith("error: ")
+
+
+def test_impossible_spec_is_refused_and_nothing_downloaded(identified: Identified,
+                                                           tmp_path: Path) -> None:
+    shutil.copy(identified.root / "profile.json", tmp_path / "profile.json")
+    before = (tmp_path / "profile.json").read_bytes()
+    with open_embedded() as connection, Session(connection, DataPaths.under(tmp_path)) as s:
+        s.start()
+        with pytest.raises(ValueError, match="joint 1"):
+            s.design(DesignSpec(b_multiplier=0.1))  # b far too small: Kd < 0
+        assert s.verified_gains == set()
+        assert s.drives.read_param(1, "kp") == 0.0
+    assert (tmp_path / "profile.json").read_bytes() == before
+
+
+def test_profile_errors_name_file_and_key(tmp_path: Path) -> None:
+    path = tmp_path / "p.json"
+    path.write_text(json.dumps({"format": "armreg-profile", "version": 1,
+                                "joints": {"1": {"model": {"K": -1}, "gains": None}}}))
+    with pytest.raises(ProfileError, match=r"p\.json: joint 1 model: K = -1 is out of range"):
+        Profile.load(path)
