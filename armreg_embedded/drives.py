@@ -229,9 +229,8 @@ class DriveGroup:
                     for feedback_hook in self.feedback_hooks:
                         feedback_hook(result.node_id, feedback)
 
-    def cycle(self) -> None:
-        """One host cycle: poll, heartbeat when due, the set-points of all drives if streaming."""
-        self.poll()
+    def transmit(self) -> None:
+        """Send the heartbeat when due and, if streaming, the set-points of all drives."""
         now = self.clock.now()
         if now >= self._next_heartbeat:
             self._next_heartbeat = now + self._heartbeat_period
@@ -271,7 +270,11 @@ class DriveGroup:
             On timeout when ``what`` names what was awaited.
         """
         end = self.clock.now() + timeout
-        while not done():
+        while True:
+            self.poll()
+            if done():
+                return
+            self.transmit()  # what done() decided goes out in the same cycle
             now = self.clock.now()
             if now >= end:
                 if what is None:
@@ -279,7 +282,6 @@ class DriveGroup:
                 raise DriveError(f"timed out after {timeout:g} s waiting for {what}")
             self._next_cycle = max(self._next_cycle + self.cycle_period, now)
             self.clock.wait_until(min(self._next_cycle, end))
-            self.cycle()
 
     # -- start-up ----------------------------------------------------------------------------
 

@@ -12,6 +12,7 @@ from armreg_embedded.design import (
     pole_placement_gains,
 )
 from armreg_embedded.fit import FitResult
+from armreg_embedded.session import PlaybackResult
 from armreg_embedded.typechecking import NodeId
 
 #: The paper's identified models, eq. 8: K [deg/s² per V], a [1/s].
@@ -85,3 +86,15 @@ def verification_table(designs: Mapping[NodeId, PidDesign]) -> str:
                      v.noise_v_per_quantum, "yes" if v.meets_spec else "; ".join(v.failures)])
     return table(["joint", "overshoot %", "ts 2% s", "GM dB", "PM deg", "delay margin ms",
                   "max linear step deg", "V per count", "meets spec"], rows)
+
+
+def tracking_table(results: Sequence[PlaybackResult]) -> str:
+    """Tabulate playback errors as the paper's Table 2, with the paper's RMS beside ours."""
+    rows: list[list[object]] = []
+    for result in results:
+        label = "with feed-forward" if result.feedforward else "no feed-forward"
+        for j in result.joints:
+            rows.append([j.node_id, label, j.rms_deg, j.max_err_deg, j.rms_taught_deg,
+                         j.max_taught_deg, PAPER_TABLE2_RMS.get(j.node_id)])
+    return table(["joint", "playback", "RMS deg", "max deg", "RMS vs taught deg",
+                  "max vs taught deg", "paper Table 2 RMS deg"], rows)

@@ -8,7 +8,7 @@ heartbeats sends the supervisor to FAULT and stops the phase) and logs what happ
 from __future__ import annotations
 
 import datetime
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -44,14 +44,30 @@ from armreg_embedded.identify import (
     RecordedStep,
     paper_plan,
 )
+from armreg_embedded.playback import (
+    PATH_TOLERANCE,
+    FeedforwardModel,
+    JointReport,
+    Playback,
+    PlaybackError,
+    PlaybackLimits,
+    approach,
+    prepare,
+)
 from armreg_embedded.profile import GAIN_KEYS, Profile
-from armreg_embedded.protocol import DriveMode, PowerState
+from armreg_embedded.protocol import DriveCommand, DriveMode, PowerState
+from armreg_embedded.route import Route, RouteStore, check_name
 from armreg_embedded.session_log import SessionLog
 from armreg_embedded.supervisor import StateChange, Supervisor, SupervisorState
+from armreg_embedded.teach import STILL_BAND, STILL_TIME, Jogger, RouteRecorder
 from armreg_embedded.typechecking import NodeId
 
 #: Longest a whole phase may run, s of session time.
 PHASE_TIMEOUT = 3600.0
+
+#: Share of the supply a playback may plan to use for speed and acceleration; the rest is
+#: the feedback's to correct with.
+PLAYBACK_VOLTAGE_SHARE = 0.5
 
 
 class PhaseError(RuntimeError):
@@ -128,6 +144,33 @@ class StepCheck:
                    t.tolist(), y.tolist(), u.tolist())
 
 
+@dataclass(frozen=True)
+class JogMove:
+    """One jog of a teach by jogging: a joint, a direction (+1/-1), for how long, s."""
+
+    node_id: NodeId
+    direction: int
+    seconds: float
+
+
+@dataclass
+class PlaybackResult:
+    """The outcome of one playback."""
+
+    route: str
+    override: float
+    feedforward: bool
+    time_scale: float
+    joints: list[JointReport]
+    run: Playback
+
+    def record(self) -> dict[str, Any]:
+        """Return the result as a JSON-ready record."""
+        return {"route": self.route, "override": self.override,
+                "feedforward": self.feedforward, "time_scale": self.time_scale,
+                "joints": [vars_of(j) for j in self.joints]}
+
+
 class Session:
     """One supervisor session.
 
@@ -155,6 +198,8 @@ class Session:
         self.drives.frame_hooks.append(self._log_frame)
         self.drives.feedback_hooks.append(self._log_joint)
         self.verified_gains: set[NodeId] = set()
+        self.routes = RouteStore(paths.routes)
+        self.route: Route | None = None
         self.discovered = False
         self._limits: dict[NodeId, JointLimits] = {}
         self._pending_setpoints: dict[NodeId, SetPoint] = {}
@@ -214,7 +259,7 @@ class Session:
 
     def route_missing(self) -> str | None:
         """Return why there is no route to play back, or None."""
-        return "no route taught or selected"
+        return None if self.route is not None else "no route taught or selected"
 
     def drives_faulted(self) -> str | None:
         """Return which drive still has a fault, or None."""
@@ -434,6 +479,171 @@ class Session:
             self.drives.write_params(node, {k: gains[k] for k in GAIN_KEYS})
             self.verified_gains.add(node)
         self.note("info", "gains from the profile downloaded and read back")
+
+    # -- TEACH -------------------------------------------------------------------------------
+
+    def teach(self, name: str, jog: Sequence[JogMove] | None = None,
+              max_duration: float = 600.0) -> Route:
+        """Record a route by lead-through (``jog`` None) or by jogging, and store it.
+
+        Lead-through puts the drives in FREE and ends when the arm has moved and then been
+        still for a second (or after ``max_duration``). Jogging moves each listed joint at the
+        teach speed for its time, one after the other, the drives holding between moves.
+        """
+        check_name(name)
+        how = "lead-through" if jog is None else "jogging"
+        self.supervisor.teach(f"teach route {name!r} by {how}")
+        recorder = RouteRecorder(self.drives.nodes)
+        self.drives.feedback_hooks.append(recorder.observe)
+        try:
+            if jog is None:
+                self.drives.bring_to(self.drives.nodes, PowerState.ENABLED, DriveMode.FREE)
+                self.note("info", "drives compliant: move the arm along the route")
+                self.run(lambda now: recorder.travel() > 1.0
+                         and recorder.still_since(now, STILL_TIME, STILL_BAND), max_duration)
+            else:
+                self._jog(jog)
+        finally:
+            self.drives.feedback_hooks.remove(recorder.observe)
+            self._pending_setpoints = {}
+        self._hold()
+        period = self.drives.read_param(self.drives.nodes[0], "feedback_period")
+        route = recorder.route(name, period, {
+            "taught_by": how, "session": self.log.session_id, "date": _today(),
+            "bus": self.connection.description})
+        self.routes.save(route)
+        self.route = route
+        self.log.record("/teach/route", "armreg.Route", "A taught route: joint angles at the "
+                        "feedback period.", self.clock.now(),
+                        {"name": name, **route.info, "t": route.t.tolist(),
+                         "q": route.q.tolist()})
+        self.supervisor.finish(f"route {name!r} taught: {len(route.t)} samples, "
+                               f"{route.duration:.2f} s, stored")
+        return route
+
+    def _jog(self, moves: Sequence[JogMove]) -> None:
+        self.drives.bring_to(self.drives.nodes, PowerState.ENABLED, DriveMode.POSITION)
+        start = {n: self._position(n) for n in self.drives.nodes}
+        limits = {n: (self._limits[n].min_deg, self._limits[n].max_deg)
+                  for n in self.drives.nodes}
+        jogger = Jogger(start, limits)
+        for move in moves:
+            begin = self.clock.now()
+            jogger.press(move.node_id, move.direction)
+
+            def jog_step(now: float, begin: float = begin, move: JogMove = move) -> bool:
+                if now - begin >= move.seconds:
+                    jogger.release(move.node_id)
+                self._pending_setpoints = jogger.step(now)
+                return now - begin >= move.seconds and not jogger.moving
+
+            self.run(jog_step)
+        end = self.clock.now()
+        self.run(lambda now: now - end >= STILL_TIME)  # hold still: the route ends at rest
+
+    def _hold(self) -> None:
+        """Hold the joints where they are: in POSITION with verified gains, else READY."""
+        if self.gains_not_verified() is None:
+            self.drives.bring_to(self.drives.nodes, PowerState.ENABLED, DriveMode.POSITION)
+        else:
+            self.drives.bring_to(self.drives.nodes, PowerState.READY)
+
+    # -- PLAYBACK ----------------------------------------------------------------------------
+
+    def select_route(self, name: str) -> Route:
+        """Take a stored route as the one to play back."""
+        self.route = self.routes.load(name)
+        return self.route
+
+    def playback(self, override: float = 1.0, feedforward: bool = True,
+                 tolerance: float = PATH_TOLERANCE,
+                 operator: Callable[[float, Playback], None] | None = None) -> PlaybackResult:
+        """Play the selected route back on the drives and report the tracking errors.
+
+        Raises
+        ------
+        PlaybackError
+            If the route leaves the joint limits (refused before anything moves) or a joint
+            leaves its path tolerance (every joint stopped under control, supervisor FAULT).
+        """
+        route = self.route
+        name = route.name if route is not None else "?"
+        self.supervisor.playback(f"play back {name!r} at {override:.0%}"
+                                 f"{'' if feedforward else ', no feed-forward'}")
+        assert route is not None  # the supervisor's guard
+        nodes = self.drives.nodes
+        limits = [self._playback_limits(n) for n in nodes]
+        period = self.drives.cycle_period
+        try:
+            trajectory = prepare(route, limits, period, override)
+        except PlaybackError as exc:
+            self.supervisor.finish(f"playback refused: {exc}")
+            raise
+        if trajectory.scale > 1.0 / override + 1e-9:
+            self.note("warning", f"route {name!r} is faster than the joints allow: played "
+                                 f"{trajectory.scale * override:.2f} times slower")
+        # Smooth references need no set-point weight: weights are for steps (see docs).
+        for node in nodes:
+            self.drives.write_params(node, {"setpoint_weight_p": 1.0})
+        self.drives.bring_to(nodes, PowerState.ENABLED, DriveMode.POSITION)
+        here = [self._position(n) for n in nodes]
+        move = approach(here, route.q[0], limits, period)
+        models = {n: self._feedforward_model(n) for n in nodes} if feedforward else None
+        run = Playback(route, trajectory, move, nodes, models, tolerance)
+        self.drives.feedback_hooks.append(run.observe)
+        self.drives.streaming = True
+        try:
+            self.run(lambda now: self._playback_step(run, now, operator))
+        except PlaybackError as exc:
+            self._controlled_stop()
+            self.supervisor.fault(str(exc))
+            self.note("error", f"{exc}: every joint stopped")
+            raise
+        finally:
+            self.drives.streaming = False
+            self.drives.feedback_hooks.remove(run.observe)
+        self._restore_weights()
+        result = PlaybackResult(route.name, override, feedforward, trajectory.scale,
+                                run.report(), run)
+        self.log.record("/playback/report", "armreg.PlaybackReport",
+                        "Tracking errors of one playback, per joint.", self.clock.now(),
+                        result.record())
+        self.supervisor.finish(f"playback of {name!r} done")
+        return result
+
+    def _playback_step(self, run: Playback, now: float,
+                       operator: Callable[[float, Playback], None] | None) -> bool:
+        if operator is not None:
+            operator(now, run)
+        for node, setpoint in run.step(now).items():
+            self.drives.clients[node].setpoint = setpoint
+        return run.done
+
+    def _playback_limits(self, node: NodeId) -> PlaybackLimits:
+        """Speed and acceleration a joint can follow with voltage to spare for control."""
+        model = self.profile.model(node) or {}
+        lim = self._limits[node]
+        headroom = PLAYBACK_VOLTAGE_SHARE * lim.v_max
+        speed = min(self.drives.read_param(node, "velocity_limit"),
+                    model["K"] * headroom / max(model["a"], 1e-9))
+        return PlaybackLimits(lim.min_deg, lim.max_deg, speed, model["K"] * headroom)
+
+    def _feedforward_model(self, node: NodeId) -> FeedforwardModel:
+        model, gains = self.profile.model(node) or {}, self.profile.gains(node) or {}
+        return FeedforwardModel(model["K"], model["a"], model["coulomb"], gains["kd"])
+
+    def _controlled_stop(self) -> None:
+        """Quick-stop every drive (each brakes, then holds) and wait until they have."""
+        for node in self.drives.nodes:
+            self.drives.command(node, DriveCommand.QUICK_STOP)
+        self.drives.run_for(0.3)
+
+    def _restore_weights(self) -> None:
+        for node in self.drives.nodes:
+            gains = self.profile.gains(node)
+            if gains is not None:
+                self.drives.write_params(node,
+                                         {"setpoint_weight_p": gains["setpoint_weight_p"]})
 
     # -- logging hooks -----------------------------------------------------------------------
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from armreg_embedded.connection import Connection
 from firmware_sim.embedded import EmbeddedSimulator
-from firmware_sim.hand import HandRoute
+from firmware_sim.hand import HandRoute, painting_pass
 from firmware_sim.plant import load_plant
 
 
@@ -57,12 +57,12 @@ def open_embedded(plant: Path | None = None, hand: Path | None = None,
     plant : Path or None
         Plant file; the paper's arm with friction when None.
     hand : Path or None
-        Hand route for lead-through; no hand when None.
+        Hand route for lead-through; the built-in painting pass when None.
     paced : bool
         Run no faster than real time.
     """
     config = load_plant(plant)
-    route = HandRoute.from_csv(hand) if hand is not None else None
+    route = HandRoute.from_csv(hand) if hand is not None else painting_pass()
     sim = EmbeddedSimulator(config, route)
-    where = f"embedded simulator ({config.source}, hand {hand or 'none'})"
+    where = f"embedded simulator ({config.source}, hand {hand or 'painting pass'})"
     return EmbeddedConnection(sim, where, paced)

@@ -256,3 +256,35 @@ class Hand:
             hand_velocity - velocity_dps
         )
         return min(max(push, -config.max_volts), config.max_volts)
+
+
+def _minimum_jerk(s: npt.NDArray[np.float64]) -> npt.NDArray[np.float64]:
+    s = np.clip(s, 0.0, 1.0)
+    return 10 * s**3 - 15 * s**4 + 6 * s**5
+
+
+def painting_pass(sample_rate: float = 100.0) -> HandRoute:
+    """Return the built-in operator's route: a painting pass over a panel, in joint space.
+
+    Four horizontal strokes of the base joint (80 deg each way, 2.4–2.7 s, so up to about
+    60 deg/s at mid-stroke), a step of the shoulder between strokes that starts before the
+    stroke has quite ended, as a person's does, and the wrist counter-rotating to keep the
+    gun square to the panel. Each move is a minimum-jerk stroke, the way human point-to-point
+    motion is shaped (Flash & Hogan, 1985); dwell times vary a little from stroke to stroke.
+    """
+    # (start time, duration, joint, change in deg)
+    strokes = [
+        (0.5, 2.5, 0, 80.0), (2.8, 0.9, 1, 8.0),
+        (3.4, 2.6, 0, -80.0), (5.8, 0.8, 1, 8.0),
+        (6.5, 2.4, 0, 80.0), (8.7, 1.0, 1, 8.0),
+        (9.5, 2.7, 0, -80.0), (12.5, 1.5, 1, -24.0),
+    ]
+    start = np.array([-40.0, 30.0, 20.0])
+    t = np.arange(0.0, 14.5 + 0.5 / sample_rate, 1.0 / sample_rate)
+    q = np.tile(start, (len(t), 1))
+    for begin, duration, joint, change in strokes:
+        q[:, joint] += change * _minimum_jerk((t - begin) / duration)
+    # The wrist keeps the gun's orientation: it turns back half the base's and all the
+    # shoulder's motion.
+    q[:, 2] = start[2] - 0.5 * (q[:, 0] - start[0]) - (q[:, 1] - start[1])
+    return HandRoute(t, q, source="built-in painting pass")

@@ -15,6 +15,9 @@ from firmware_sim.drive import DriveFirmware
 from firmware_sim.hand import Hand, HandRoute
 from firmware_sim.plant import JointConfig, JointPhysics, PlantConfig
 
+#: The operator lets go of the arm this long after the end of the hand route, s.
+HAND_RELEASE = 0.5
+
 #: Where a joint rests at power-up without a hand route: at 0 deg, but at least this far, deg,
 #: from its hard stops.
 HOME_CLEARANCE = 10.0
@@ -97,5 +100,7 @@ class DriveRack:
     def _push(self, index: int, t: float, joint: JointPhysics) -> float:
         if self.hand is None or self.hand_started is None:
             return 0.0
-        return self.hand.push_volts(t - self.hand_started, index, joint.angle_deg,
-                                    joint.velocity_dps)
+        elapsed = t - self.hand_started
+        if elapsed > self.hand.route.duration + HAND_RELEASE:
+            self.hand.grips = False
+        return self.hand.push_volts(elapsed, index, joint.angle_deg, joint.velocity_dps)

@@ -10,12 +10,13 @@ from typing import Any
 
 from armreg_embedded.design import DesignSpec
 from armreg_embedded.identify import paper_plan
-from armreg_embedded.report import formula_notes, models_table
+from armreg_embedded.report import formula_notes, models_table, tracking_table
 from armreg_embedded.session import DataPaths, Session
 from armreg_embedded.simulator import open_embedded
 from armreg_embedded.subparsers.design import design_and_report
 
 DEFAULT_DIR = Path("armreg-demo")
+DEMO_ROUTE = "painting-pass"
 
 
 def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -48,6 +49,9 @@ def _do_demo(args: argparse.Namespace) -> int:
             print(formula_notes(fits))
             spec = DesignSpec()
             design_and_report(session, spec, paper_gains=False, step_test=True)
+            session.teach(DEMO_ROUTE)
+            results = [session.playback(feedforward=ff) for ff in (True, False)]
+            print(tracking_table(results))
         finally:
             log = session.close()
         sim_seconds = connection.clock.now()
@@ -55,8 +59,14 @@ def _do_demo(args: argparse.Namespace) -> int:
         "joints": [
             {"node_id": node,
              "model": {k: (session.profile.model(node) or {})[k] for k in ("K", "a", "coulomb")},
-             "gains": {k: (session.profile.gains(node) or {})[k] for k in ("kp", "ki", "kd")}}
-            for node in session.drives.nodes],
+             "gains": {k: (session.profile.gains(node) or {})[k] for k in ("kp", "ki", "kd")},
+             "rms_deg": ours.rms_taught_deg, "max_err_deg": ours.max_taught_deg,
+             "rms_vs_commanded_deg": ours.rms_deg, "max_vs_commanded_deg": ours.max_err_deg,
+             "without_feedforward": {"rms_deg": bare.rms_taught_deg,
+                                     "max_err_deg": bare.max_taught_deg}}
+            for node, ours, bare in zip(session.drives.nodes, results[0].joints,
+                                        results[1].joints, strict=True)],
+        "route": DEMO_ROUTE,
         "sim_seconds": sim_seconds,
         "wall_seconds": time.perf_counter() - wall_start,
         "log": str(log),

@@ -1,0 +1,406 @@
+"""PLAYBACK: a taught route regenerated as the drives' references, with model feed-forward.
+
+:func:`prepare` turns a route into a trajectory the arm can follow: resampled, smoothed of
+recording noise (a Savitzky–Golay filter keeps the path and gives its derivatives), checked
+against the joint limits (outside the position limits: refused; too fast: slowed by uniform
+time scaling, never clipped) and scaled by the speed override. :class:`Playback` streams it
+tick by tick, on a path clock that pause, resume and stop slow down and speed up smoothly
+along the path, watches the path tolerance and reports the tracking errors.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.signal import savgol_filter
+
+from armreg_embedded.drives import FRAME_TIME, Feedback, SetPoint, sample_time
+from armreg_embedded.route import Route
+from armreg_embedded.typechecking import NodeId
+
+FloatArray = NDArray[np.float64]
+
+#: Window of the smoothing filter, s: well below the fastest human stroke (~0.3 s), well
+#: above the encoder's quantisation steps at the feedback rate.
+SMOOTHING_WINDOW = 0.04
+#: Default path tolerance, deg: beyond it every joint stops and the supervisor faults.
+PATH_TOLERANCE = 2.0
+#: Pause, resume and stop change the path speed over this long, s.
+RATE_RAMP = 0.3
+#: Goal reached when every joint is this close, deg, for SETTLE_TIME s (or SETTLE_TIMEOUT).
+SETTLE_BAND = 0.02
+SETTLE_TIME = 0.1
+SETTLE_TIMEOUT = 2.0
+#: Friction feed-forward is blended in over this speed, deg/s, so reversals stay smooth.
+FRICTION_BLEND = 0.5
+
+
+class PlaybackError(RuntimeError):
+    """A route that cannot be played, or a playback stopped by the path tolerance."""
+
+
+@dataclass(frozen=True)
+class PlaybackLimits:
+    """What a joint may do during playback: position window, deg; speed, deg/s; deg/s²."""
+
+    min_deg: float
+    max_deg: float
+    max_velocity: float
+    max_acceleration: float
+
+
+@dataclass(frozen=True)
+class FeedforwardModel:
+    """The identified model and gains the feed-forward needs."""
+
+    K: float
+    a: float
+    coulomb: float
+    kd: float
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Positions, velocities and accelerations on a uniform time grid.
+
+    Attributes
+    ----------
+    t : numpy.ndarray
+        Trajectory time, s, from 0.
+    q, v, acc : numpy.ndarray
+        deg, deg/s, deg/s²; shape (len(t), 3).
+    scale : float
+        How much slower than taught (1 = as taught; 2 = half speed).
+    """
+
+    t: FloatArray
+    q: FloatArray
+    v: FloatArray
+    acc: FloatArray
+    scale: float = 1.0
+
+    @property
+    def duration(self) -> float:
+        """Length, s."""
+        return float(self.t[-1])
+
+    def sample(self, tau: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """Return q, v, acc at trajectory time tau (linear between grid points)."""
+        tau = min(max(tau, 0.0), self.duration)
+        k = min(int(tau / (self.t[1] - self.t[0])), len(self.t) - 2)
+        w = (tau - self.t[k]) / (self.t[k + 1] - self.t[k])
+        return tuple(arr[k] + w * (arr[k + 1] - arr[k])
+                     for arr in (self.q, self.v, self.acc))
+
+
+def _odd(n: int) -> int:
+    return n if n % 2 else n + 1
+
+
+def prepare(route: Route, limits: Sequence[PlaybackLimits], period: float,
+            override: float = 1.0) -> Trajectory:
+    """Turn a taught route into a trajectory inside the joints' limits.
+
+    Parameters
+    ----------
+    route : Route
+        The taught route.
+    limits : sequence of PlaybackLimits
+        Per joint (route column order).
+    period : float
+        Grid period, s (the set-point period).
+    override : float
+        Speed override, 0.01 … 1.
+
+    Raises
+    ------
+    PlaybackError
+        If the route leaves a joint's position window or the override is out of range.
+    """
+    if not 0.01 <= override <= 1.0:
+        raise PlaybackError(f"speed override {override:.0%} is outside 1 … 100 %")
+    for j, lim in enumerate(limits):
+        lo, hi = float(route.q[:, j].min()), float(route.q[:, j].max())
+        if lo < lim.min_deg or hi > lim.max_deg:
+            worst = lo if lo < lim.min_deg else hi
+            raise PlaybackError(f"route {route.name}: joint {j + 1} reaches {worst:.2f} deg, "
+                                f"outside its limits [{lim.min_deg:g}, {lim.max_deg:g}]")
+    grid = np.arange(0.0, route.duration + 1e-9, period)
+    q = route.at(route.t[0] + grid)
+    window = _odd(max(5, round(SMOOTHING_WINDOW / period)))
+    if len(grid) > window:
+        smooth = [savgol_filter(q, window, 3, deriv=d, delta=period, axis=0, mode="interp")
+                  for d in (0, 1, 2)]
+    else:  # too short to smooth: finite differences
+        v = np.gradient(q, period, axis=0)
+        smooth = [q, v, np.gradient(v, period, axis=0)]
+    q, v, acc = smooth
+    # Uniform time scaling keeps the path: speeds scale by 1/s, accelerations by 1/s².
+    scale = 1.0
+    for j, lim in enumerate(limits):
+        scale = max(scale, float(np.abs(v[:, j]).max()) / lim.max_velocity,
+                    math.sqrt(float(np.abs(acc[:, j]).max()) / lim.max_acceleration))
+    scale /= override
+    return Trajectory(grid * scale, q, v / scale, acc / scale**2, scale)
+
+
+def approach(start: Sequence[float], goal: Sequence[float], limits: Sequence[PlaybackLimits],
+             period: float) -> Trajectory:
+    """Return a minimum-jerk move from where the arm is to a route's start.
+
+    Its duration lets the slowest joint stay within half its speed and acceleration limits
+    (peak speed of a minimum-jerk move 1.875 d/T, peak acceleration 5.77 d/T²).
+    """
+    distance = np.abs(np.asarray(goal) - np.asarray(start))
+    duration = max([0.5] + [max(1.875 * d / (0.5 * lim.max_velocity),
+                                math.sqrt(5.77 * d / (0.5 * lim.max_acceleration)))
+                            for d, lim in zip(distance, limits, strict=True)])
+    t = np.arange(0.0, duration + period / 2, period)
+    s = np.clip(t / duration, 0.0, 1.0)
+    delta = np.asarray(goal) - np.asarray(start)
+    shape = 10 * s**3 - 15 * s**4 + 6 * s**5
+    speed = (30 * s**2 - 60 * s**3 + 30 * s**4) / duration
+    accel = (60 * s - 180 * s**2 + 120 * s**3) / duration**2
+    return Trajectory(t, np.asarray(start) + np.outer(shape, delta), np.outer(speed, delta),
+                      np.outer(accel, delta))
+
+
+def feedforward(model: FeedforwardModel, v: float, acc: float) -> float:
+    """Voltage that makes the model follow (v, acc), plus the D term on measurement, V.
+
+    The plant needs (acc + a v)/K and the Coulomb friction in the direction of motion; the
+    drive's derivative acts on the measured angle only, so kd·v restores its share of the
+    reference's motion.
+    """
+    friction = model.coulomb * v / math.sqrt(v * v + FRICTION_BLEND**2)
+    return (acc + model.a * v) / model.K + friction + model.kd * v
+
+
+class Stage(enum.Enum):
+    """Where a playback is."""
+
+    APPROACH = "approach"
+    ROUTE = "route"
+    SETTLE = "settle"
+    DONE = "done"
+
+
+@dataclass
+class _PathClock:
+    tau: float = 0.0
+    rate: float = 1.0
+    target: float = 1.0
+    last: float | None = None
+
+    def advance(self, now: float) -> float:
+        dt = 0.0 if self.last is None else now - self.last
+        self.last = now
+        step = dt / RATE_RAMP
+        self.rate += max(-step, min(step, self.target - self.rate))
+        self.tau += self.rate * dt
+        return self.tau
+
+
+@dataclass
+class JointReport:
+    """Tracking of one joint over the route (approach and settling excluded).
+
+    Attributes
+    ----------
+    rms_deg, max_err_deg : float
+        Against the reference actually commanded.
+    rms_taught_deg, max_taught_deg : float
+        Against the raw taught route (at the same point of the path).
+    samples : int
+        Feedback samples counted.
+    """
+
+    node_id: NodeId
+    rms_deg: float
+    max_err_deg: float
+    rms_taught_deg: float
+    max_taught_deg: float
+    samples: int
+
+
+@dataclass
+class _Samples:
+    t: list[float] = field(default_factory=list)
+    y: list[float] = field(default_factory=list)
+    ref: list[float] = field(default_factory=list)
+    taught: list[float] = field(default_factory=list)
+
+
+class Playback:
+    """One playback of a route on the drives, stepped once per host cycle.
+
+    Parameters
+    ----------
+    route : Route
+        The taught route (the report compares against it).
+    trajectory : Trajectory
+        The prepared route.
+    approach_move : Trajectory
+        From where the arm is to the route's start.
+    nodes : sequence of int
+        Joints in route column order.
+    models : dict or None
+        Per joint, the model for feed-forward; None plays without feed-forward.
+    tolerance : float
+        Path tolerance, deg.
+    """
+
+    def __init__(self, route: Route, trajectory: Trajectory, approach_move: Trajectory,
+                 nodes: Sequence[NodeId], models: Mapping[NodeId, FeedforwardModel] | None,
+                 tolerance: float = PATH_TOLERANCE) -> None:
+        self.route = route
+        self.trajectory = trajectory
+        self.nodes = tuple(nodes)
+        self.models = models
+        self.tolerance = tolerance
+        self.stage = Stage.APPROACH
+        self._moves = {Stage.APPROACH: approach_move, Stage.ROUTE: trajectory}
+        self._clock = _PathClock()
+        self._history: list[tuple[float, Stage, float]] = []  # (time, stage, tau)
+        self._samples = {n: _Samples() for n in self.nodes}
+        self._settled_since: float | None = None
+        self._settle_start = 0.0
+        self._last: dict[NodeId, float] = {}
+        self._stopping = False
+
+    # -- operator ----------------------------------------------------------------------------
+
+    def pause(self) -> None:
+        """Slow down along the path to a standstill."""
+        self._clock.target = 0.0
+
+    def resume(self) -> None:
+        """Speed up along the path again."""
+        self._clock.target = 1.0
+
+    def stop(self) -> None:
+        """Slow down along the path, then end the playback where the arm stands."""
+        self._clock.target = 0.0
+        self._stopping = True
+
+    # -- cycle -------------------------------------------------------------------------------
+
+    def step(self, now: float) -> dict[NodeId, SetPoint]:
+        """Advance the path clock; return the set-points of all joints for this cycle."""
+        tau = self._clock.advance(now)
+        move = self._moves.get(self.stage)
+        if move is not None and tau >= move.duration:
+            self._next_stage(now)
+            tau = self._clock.tau
+            move = self._moves.get(self.stage)
+        if self._stopping and self._clock.rate == 0.0 and self.stage is not Stage.DONE:
+            self.stage = Stage.DONE
+        self._history.append((now, self.stage, tau))
+        setpoints: dict[NodeId, SetPoint] = {}
+        for k, node in enumerate(self.nodes):
+            if move is None:  # settling or done: hold the goal
+                q = self.trajectory.q[-1]
+                setpoints[node] = SetPoint(float(q[k]))
+                continue
+            # The frame reaches the drive after the frames before it in this cycle's burst;
+            # from then on the drive runs on with the set-point's velocity.
+            rate = self._clock.rate
+            q, v, acc = move.sample(tau + rate * (k + 1) * FRAME_TIME)
+            speed = rate * float(v[k])
+            voltage = 0.0
+            if self.models is not None:
+                voltage = feedforward(self.models[node], speed, rate**2 * float(acc[k]))
+            setpoints[node] = SetPoint(float(q[k]), speed, voltage)
+        return setpoints
+
+    def _next_stage(self, now: float) -> None:
+        self._clock.tau = 0.0
+        if self.stage is Stage.APPROACH:
+            self.stage = Stage.ROUTE
+        elif self.stage is Stage.ROUTE:
+            self.stage = Stage.SETTLE
+            self._settle_start = now
+
+    @property
+    def done(self) -> bool:
+        """True once the goal is reached (or the playback was stopped)."""
+        return self.stage is Stage.DONE
+
+    def observe(self, node: NodeId, feedback: Feedback) -> None:
+        """Check a feedback sample against the path and keep it for the report (a hook).
+
+        Raises
+        ------
+        PlaybackError
+            If the joint is further from its reference than the path tolerance.
+        """
+        if node not in self._samples or not self._history:
+            return
+        t = sample_time(feedback)
+        stage, tau = self._stage_at(t)
+        move = self._moves.get(stage)
+        column = self.nodes.index(node)
+        reference = (move.sample(tau)[0] if move is not None
+                     else self.trajectory.sample(self.trajectory.duration)[0])[column]
+        error = feedback.position - float(reference)
+        if abs(error) > self.tolerance:
+            raise PlaybackError(f"joint {node} is {error:+.2f} deg off its path during the "
+                                f"{stage.value} (tolerance {self.tolerance:g} deg)")
+        self._last[node] = abs(error)
+        if stage is Stage.ROUTE:
+            samples = self._samples[node]
+            route_time = self.route.t[0] + tau / self.trajectory.scale
+            samples.t.append(t)
+            samples.y.append(feedback.position)
+            samples.ref.append(float(reference))
+            samples.taught.append(float(self.route.at(route_time)[0, column]))
+        elif stage is Stage.SETTLE:
+            self._check_settled(t)
+
+    def _check_settled(self, t: float) -> None:
+        close = len(self._last) == len(self.nodes) and max(self._last.values()) < SETTLE_BAND
+        if not close:
+            self._settled_since = None
+        elif self._settled_since is None:
+            self._settled_since = t
+        if (self._settled_since is not None and t - self._settled_since >= SETTLE_TIME) or (
+                t - self._settle_start > SETTLE_TIMEOUT):
+            self.stage = Stage.DONE
+
+    def _stage_at(self, t: float) -> tuple[Stage, float]:
+        # The path clock's history, searched backwards: samples lag commands by a cycle.
+        for k in range(len(self._history) - 1, 0, -1):
+            t1, stage1, tau1 = self._history[k]
+            t0, stage0, tau0 = self._history[k - 1]
+            if t0 <= t <= t1:
+                if stage0 is not stage1:
+                    return stage1, tau1
+                w = 0.0 if t1 == t0 else (t - t0) / (t1 - t0)
+                return stage1, tau0 + w * (tau1 - tau0)
+            if t0 < t:
+                break
+        return self._history[-1][1], self._history[-1][2]
+
+    def report(self) -> list[JointReport]:
+        """Return RMS and maximum errors per joint over the route."""
+        reports = []
+        for node, s in self._samples.items():
+            y = np.array(s.y)
+            err = y - np.array(s.ref)
+            taught = y - np.array(s.taught)
+            reports.append(JointReport(
+                node, float(np.sqrt(np.mean(err**2))) if len(y) else math.nan,
+                float(np.abs(err).max()) if len(y) else math.nan,
+                float(np.sqrt(np.mean(taught**2))) if len(y) else math.nan,
+                float(np.abs(taught).max()) if len(y) else math.nan, len(y)))
+        return reports
+
+    def samples(self, node: NodeId) -> dict[str, list[float]]:
+        """Return the recorded samples of a joint (time, angle, reference, taught route)."""
+        s = self._samples[node]
+        return {"t": s.t, "y": s.y, "ref": s.ref, "taught": s.taught}
