@@ -22,12 +22,17 @@ class TimeBase(Protocol):
         """Return once time t, s, has come (in virtual time: make it come)."""
         ...
 
+    def from_bus(self, timestamp: float) -> float:
+        """Return a received frame's bus time stamp on this clock, s."""
+        ...
+
 
 class RealTime:
     """Monotonic wall-clock time from the moment of creation."""
 
     def __init__(self) -> None:
         self._start = time.monotonic()
+        self._epoch_start = time.time()  # python-can stamps frames in Unix time
 
     def now(self) -> float:
         """Return seconds since creation."""
@@ -38,6 +43,10 @@ class RealTime:
         delay = t - self.now()
         if delay > 0:
             time.sleep(delay)
+
+    def from_bus(self, timestamp: float) -> float:
+        """Return a Unix-time frame stamp as seconds since creation."""
+        return timestamp - self._epoch_start
 
 
 @dataclass(frozen=True)

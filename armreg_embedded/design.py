@@ -70,8 +70,9 @@ class DesignSpec:
     pot_tolerance : float
         Overshoot allowed above ``pot`` in verification, as a fraction.
     ts_tolerance : float
-        Settling time allowed above ``ts`` in verification [s]. ``ts`` comes from the 4/(zd wd)
-        envelope; the true 2 % settling time of the designed pole set is 0.127 s for 0.12.
+        Settling time allowed above ``ts`` in verification, as a fraction of ``ts`` (0.13 s
+        for 0.12 s). ``ts`` comes from the 4/(zd wd) envelope; the true 2 % settling time of
+        the designed pole set is 0.127 s for 0.12.
     max_noise_fraction : float
         Largest D-term voltage step per encoder count allowed, as a fraction of ``v_limit``.
     """
@@ -83,8 +84,13 @@ class DesignSpec:
     v_limit: float = 48.0
     filter_ratio: float = 1.0
     pot_tolerance: float = 0.005
-    ts_tolerance: float = 0.01
+    ts_tolerance: float = 0.1 / 1.2
     max_noise_fraction: float = 0.25
+
+    @property
+    def ts_limit(self) -> float:
+        """Longest 2 % settling time the verification accepts, s."""
+        return self.ts * (1.0 + self.ts_tolerance)
 
     @property
     def zd(self) -> float:
@@ -388,8 +394,8 @@ def _verify(plant: _Sampled, gains: PidGains, spec: DesignSpec, quantum_deg: flo
             failures.append(
                 f"overshoot {overshoot:.2f} % > {100.0 * (spec.pot + spec.pot_tolerance):.2f} %"
             )
-        if settling > spec.ts + spec.ts_tolerance:
-            limit = spec.ts + spec.ts_tolerance
+        if settling > spec.ts_limit:
+            limit = spec.ts_limit
             failures.append(f"2 % settling time {settling:.3f} s > {limit:.3f} s")
     else:
         failures.append(f"unstable: closed-loop pole at |z| = {np.max(np.abs(poles_z)):.4f}")

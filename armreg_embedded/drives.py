@@ -43,21 +43,22 @@ ANSWER_TIMEOUT = 0.5
 FRAME_TIME = protocol.frame_bits(8) / protocol.bitrate()
 
 
-def sample_time(feedback: Feedback) -> float:
-    """Return when a feedback sample was taken: one frame time before it arrived, s."""
-    return feedback.t - FRAME_TIME
+#: Frames closer than this to back-to-back count as one burst (time-stamp resolution), s.
+BURST_GAP = 5e-6
+
+#: The host cycle runs this long after the drives' feedback ticks, s, so that its own frames
+#: and the drives' feedback never wait for each other on the bus.
+CYCLE_PHASE = 0.0003
 
 
-def first_tick_after(sent_at: float, tick_seen: float, loop_hz: float, drives: int) -> float:
+def first_tick_after(sent_at: float, tick_seen: float, loop_hz: float) -> float:
     """Return when a drive first acts on a frame the host sent at ``sent_at``, s.
 
     The drive acts at its first control tick after the frame arrives (one frame time after
-    it was sent). Its ticks fall every loop period from ``tick_seen``, a feedback sample
-    time, which may be late by the feedback of the other ``drives - 1`` drives of that tick.
+    it was sent); its ticks fall every loop period from ``tick_seen``, a feedback sample time.
     """
     period = 1.0 / loop_hz
-    tick = tick_seen - (drives - 1) * FRAME_TIME
-    return tick + math.ceil((sent_at + FRAME_TIME - tick) / period) * period
+    return tick_seen + math.ceil((sent_at + FRAME_TIME - tick_seen) / period) * period
 
 
 class DriveError(RuntimeError):
@@ -72,6 +73,9 @@ class Feedback:
     ----------
     t : float
         Reception time, s.
+    sampled : float
+        When the drive took the sample, s: where the burst of frames it arrived in began on
+        the bus (drives send their feedback together, each waits for the ones before it).
     position : float
         Joint angle at encoder resolution, deg.
     velocity : float
@@ -83,6 +87,7 @@ class Feedback:
     """
 
     t: float
+    sampled: float
     position: float
     velocity: float
     voltage: float
@@ -125,12 +130,12 @@ class DriveClient:
     setpoint: SetPoint | None = None
     answers: dict[int, _ParamAnswer] = field(default_factory=dict)
 
-    def digest(self, frame: Frame) -> Feedback | None:
+    def digest(self, frame: Frame, burst_start: float) -> Feedback | None:
         """Take in a frame from this drive; return it as Feedback if it was one."""
         s = frame.signals
         if frame.kind == "FEEDBACK":
-            self.feedback = Feedback(frame.timestamp, s["position"], s["velocity"],
-                                     s["voltage"], bool(s["saturated"]))
+            self.feedback = Feedback(frame.timestamp, burst_start, s["position"],
+                                     s["velocity"], s["voltage"], bool(s["saturated"]))
             return self.feedback
         if frame.kind == "STATUS":
             self.state = PowerState(int(s["power_state"]))
@@ -200,7 +205,8 @@ class DriveGroup:
         self._heartbeat_period = protocol.cycle_time("HOST_HEARTBEAT") or 0.05
         self._status_period = protocol.cycle_time("STATUS", self.nodes[0]) or 0.05
         self._next_heartbeat = 0.0
-        self._next_cycle = 0.0
+        self._last_rx = -1.0
+        self._burst_start = 0.0
 
     # -- frames ------------------------------------------------------------------------------
 
@@ -218,13 +224,18 @@ class DriveGroup:
     def poll(self) -> None:
         """Take in every frame received so far."""
         while (msg := self.bus.recv(0.0)) is not None:
+            msg.timestamp = self.clock.from_bus(msg.timestamp)
             for hook in self.frame_hooks:
                 hook(msg, False)
+            start = msg.timestamp - FRAME_TIME
+            if abs(start - self._last_rx) > BURST_GAP:
+                self._burst_start = start
+            self._last_rx = msg.timestamp
             result = self._checker.check(msg)
             if isinstance(result, Rejection):
                 self.rejections.append(result)
             elif isinstance(result, Frame) and result.node_id in self.clients:
-                feedback = self.clients[result.node_id].digest(result)
+                feedback = self.clients[result.node_id].digest(result, self._burst_start)
                 if feedback is not None:
                     for feedback_hook in self.feedback_hooks:
                         feedback_hook(result.node_id, feedback)
@@ -280,8 +291,12 @@ class DriveGroup:
                 if what is None:
                     return
                 raise DriveError(f"timed out after {timeout:g} s waiting for {what}")
-            self._next_cycle = max(self._next_cycle + self.cycle_period, now)
-            self.clock.wait_until(min(self._next_cycle, end))
+            self.clock.wait_until(min(self._next_cycle_after(now), end))
+
+    def _next_cycle_after(self, now: float) -> float:
+        # Cycles fall CYCLE_PHASE after the drives' last feedback burst, every cycle period.
+        anchor = self._burst_start + CYCLE_PHASE
+        return anchor + math.ceil((now + 1e-9 - anchor) / self.cycle_period) * self.cycle_period
 
     # -- start-up ----------------------------------------------------------------------------
 

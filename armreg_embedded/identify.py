@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from armreg_embedded.drives import Feedback, SetPoint, first_tick_after, sample_time
+from armreg_embedded.drives import Feedback, SetPoint, first_tick_after
 from armreg_embedded.fit import FitResult, StepResponse, fit_joint
 from armreg_embedded.typechecking import NodeId
 
@@ -175,7 +175,7 @@ class Identification:
         run = self._runs.get(node)
         if run is None or run.phase is _Phase.DONE:
             return
-        run.samples_t.append(sample_time(feedback))
+        run.samples_t.append(feedback.sampled)
         run.samples_y.append(feedback.position)
 
     def step(self, now: float) -> list[RecordedStep]:
@@ -233,8 +233,7 @@ class Identification:
         run.start_angle = run.samples_y[-1]
         run.start_setpoint = run.setpoint
         run.setpoint = run.targets[run.index]
-        run.step_start = first_tick_after(now, run.samples_t[-1], run.limits.loop_hz,
-                                          len(self._runs))
+        run.step_start = first_tick_after(now, run.samples_t[-1], run.limits.loop_hz)
         run.samples_t.clear()
         run.samples_y.clear()
 

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.signal import savgol_filter
 
-from armreg_embedded.drives import FRAME_TIME, Feedback, SetPoint, sample_time
+from armreg_embedded.drives import FRAME_TIME, Feedback, SetPoint
 from armreg_embedded.route import Route
 from armreg_embedded.typechecking import NodeId
 
@@ -56,12 +56,11 @@ class PlaybackLimits:
 
 @dataclass(frozen=True)
 class FeedforwardModel:
-    """The identified model and gains the feed-forward needs."""
+    """The identified model the feed-forward inverts: K [deg/s² per V], a [1/s], coulomb [V]."""
 
     K: float
     a: float
     coulomb: float
-    kd: float
 
 
 @dataclass(frozen=True)
@@ -171,14 +170,16 @@ def approach(start: Sequence[float], goal: Sequence[float], limits: Sequence[Pla
 
 
 def feedforward(model: FeedforwardModel, v: float, acc: float) -> float:
-    """Voltage that makes the model follow (v, acc), plus the D term on measurement, V.
+    """Return the voltage that makes the model follow (v, acc), V.
 
-    The plant needs (acc + a v)/K and the Coulomb friction in the direction of motion; the
-    drive's derivative acts on the measured angle only, so kd·v restores its share of the
-    reference's motion.
+    The plant needs (acc + a v)/K and the Coulomb friction in the direction of motion.
+    During playback the drive's derivative acts on the error (set-point weight 1), so the
+    kd·v that a derivative on the measurement would need is the drive's own doing: sent as
+    feed-forward it would overflow the set-point's ±51 V field at speed (kd·v is 136 V for
+    joint 1 at 150 deg/s) although the sum with the drive's D term is small.
     """
     friction = model.coulomb * v / math.sqrt(v * v + FRICTION_BLEND**2)
-    return (acc + model.a * v) / model.K + friction + model.kd * v
+    return (acc + model.a * v) / model.K + friction
 
 
 class Stage(enum.Enum):
@@ -253,16 +254,20 @@ class Playback:
         Per joint, the model for feed-forward; None plays without feed-forward.
     tolerance : float
         Path tolerance, deg.
+    feedforward_lead : float
+        How far ahead of a set-point its feed-forward is taken, s: half the time the drive
+        holds it (half a set-point period plus half a control period).
     """
 
     def __init__(self, route: Route, trajectory: Trajectory, approach_move: Trajectory,
                  nodes: Sequence[NodeId], models: Mapping[NodeId, FeedforwardModel] | None,
-                 tolerance: float = PATH_TOLERANCE) -> None:
+                 tolerance: float = PATH_TOLERANCE, feedforward_lead: float = 0.0) -> None:
         self.route = route
         self.trajectory = trajectory
         self.nodes = tuple(nodes)
         self.models = models
         self.tolerance = tolerance
+        self.feedforward_lead = feedforward_lead
         self.stage = Stage.APPROACH
         self._moves = {Stage.APPROACH: approach_move, Stage.ROUTE: trajectory}
         self._clock = _PathClock()
@@ -310,11 +315,16 @@ class Playback:
             # The frame reaches the drive after the frames before it in this cycle's burst;
             # from then on the drive runs on with the set-point's velocity.
             rate = self._clock.rate
-            q, v, acc = move.sample(tau + rate * (k + 1) * FRAME_TIME)
+            arrival = tau + rate * (k + 1) * FRAME_TIME
+            q, v, _ = move.sample(arrival)
             speed = rate * float(v[k])
             voltage = 0.0
             if self.models is not None:
-                voltage = feedforward(self.models[node], speed, rate**2 * float(acc[k]))
+                # The drive holds the feed-forward until the next set-point and applies it
+                # tick by tick: it is right for the middle of that time, not its start.
+                _, v_ff, acc_ff = move.sample(arrival + rate * self.feedforward_lead)
+                voltage = feedforward(self.models[node], rate * float(v_ff[k]),
+                                      rate**2 * float(acc_ff[k]))
             setpoints[node] = SetPoint(float(q[k]), speed, voltage)
         return setpoints
 
@@ -341,7 +351,7 @@ class Playback:
         """
         if node not in self._samples or not self._history:
             return
-        t = sample_time(feedback)
+        t = feedback.sampled
         stage, tau = self._stage_at(t)
         move = self._moves.get(stage)
         column = self.nodes.index(node)
@@ -373,7 +383,11 @@ class Playback:
             self.stage = Stage.DONE
 
     def _stage_at(self, t: float) -> tuple[Stage, float]:
-        # The path clock's history, searched backwards: samples lag commands by a cycle.
+        # The path clock's history, searched backwards. A sample taken after the last cycle
+        # (it arrives before this cycle's step) is on the path the clock has run on since.
+        t_last, stage_last, tau_last = self._history[-1]
+        if t >= t_last:
+            return stage_last, tau_last + self._clock.rate * (t - t_last)
         for k in range(len(self._history) - 1, 0, -1):
             t1, stage1, tau1 = self._history[k]
             t0, stage0, tau0 = self._history[k - 1]

@@ -33,7 +33,6 @@ from armreg_embedded.drives import (
     Feedback,
     SetPoint,
     first_tick_after,
-    sample_time,
 )
 from armreg_embedded.fit import FitResult
 from armreg_embedded.identify import (
@@ -64,6 +63,9 @@ from armreg_embedded.typechecking import NodeId
 
 #: Longest a whole phase may run, s of session time.
 PHASE_TIMEOUT = 3600.0
+
+#: Set-point weights during playback: the whole PID on the error.
+TRACKING_WEIGHTS = {"setpoint_weight_p": 1.0, "setpoint_weight_d": 1.0}
 
 #: Share of the supply a playback may plan to use for speed and acceleration; the rest is
 #: the feedback's to correct with.
@@ -134,7 +136,7 @@ class StepCheck:
     def measure(cls, node: NodeId, amplitude: float, start: float, t0: float,
                 samples: list[Feedback]) -> StepCheck:
         """Compute the figures from feedback samples of the step."""
-        t = np.array([sample_time(f) - t0 for f in samples])
+        t = np.array([f.sampled - t0 for f in samples])
         y = np.array([f.position - start for f in samples])
         u = np.array([f.voltage for f in samples])
         info = control.step_info(y / amplitude, T=t, yfinal=1.0, SettlingTimeThreshold=0.02)
@@ -454,8 +456,7 @@ class Session:
         sent = self.clock.now()
         feedback = self.drives.clients[node].feedback
         assert feedback is not None  # _position read it
-        t0 = first_tick_after(sent, sample_time(feedback), self._limits[node].loop_hz,
-                              len(self.drives.nodes))
+        t0 = first_tick_after(sent, feedback.sampled, self._limits[node].loop_hz)
         self._pending_setpoints = {node: SetPoint(start + amplitude_deg)}
         try:
             self.run(lambda now: now - t0 >= duration_s)
@@ -465,7 +466,7 @@ class Session:
             self.drives.feedback_hooks.remove(record)
             self._pending_setpoints = {}
         self.drives.bring_to([node], PowerState.READY)
-        out = [f for f in samples if t0 <= sample_time(f) <= t0 + duration_s]
+        out = [f for f in samples if t0 <= f.sampled <= t0 + duration_s]
         return StepCheck.measure(node, amplitude_deg, start, t0, out)
 
     def load_gains(self) -> None:
@@ -582,26 +583,28 @@ class Session:
         if trajectory.scale > 1.0 / override + 1e-9:
             self.note("warning", f"route {name!r} is faster than the joints allow: played "
                                  f"{trajectory.scale * override:.2f} times slower")
-        # Smooth references need no set-point weight: weights are for steps (see docs).
+        # Smooth references want the loop on the error: the weights are for steps (see
+        # docs/method.md); they are restored afterwards.
         for node in nodes:
-            self.drives.write_params(node, {"setpoint_weight_p": 1.0})
+            self.drives.write_params(node, TRACKING_WEIGHTS)
         self.drives.bring_to(nodes, PowerState.ENABLED, DriveMode.POSITION)
         here = [self._position(n) for n in nodes]
         move = approach(here, route.q[0], limits, period)
         models = {n: self._feedforward_model(n) for n in nodes} if feedforward else None
-        run = Playback(route, trajectory, move, nodes, models, tolerance)
+        lead = 0.5 * period + 0.5 / self._limits[nodes[0]].loop_hz
+        run = Playback(route, trajectory, move, nodes, models, tolerance, lead)
         self.drives.feedback_hooks.append(run.observe)
         self.drives.streaming = True
         try:
             self.run(lambda now: self._playback_step(run, now, operator))
         except PlaybackError as exc:
+            self._detach(run)  # the stop must not be judged against the path
             self._controlled_stop()
             self.supervisor.fault(str(exc))
             self.note("error", f"{exc}: every joint stopped")
             raise
         finally:
-            self.drives.streaming = False
-            self.drives.feedback_hooks.remove(run.observe)
+            self._detach(run)
         self._restore_weights()
         result = PlaybackResult(route.name, override, feedforward, trajectory.scale,
                                 run.report(), run)
@@ -610,6 +613,11 @@ class Session:
                         result.record())
         self.supervisor.finish(f"playback of {name!r} done")
         return result
+
+    def _detach(self, run: Playback) -> None:
+        self.drives.streaming = False
+        if run.observe in self.drives.feedback_hooks:
+            self.drives.feedback_hooks.remove(run.observe)
 
     def _playback_step(self, run: Playback, now: float,
                        operator: Callable[[float, Playback], None] | None) -> bool:
@@ -629,8 +637,8 @@ class Session:
         return PlaybackLimits(lim.min_deg, lim.max_deg, speed, model["K"] * headroom)
 
     def _feedforward_model(self, node: NodeId) -> FeedforwardModel:
-        model, gains = self.profile.model(node) or {}, self.profile.gains(node) or {}
-        return FeedforwardModel(model["K"], model["a"], model["coulomb"], gains["kd"])
+        model = self.profile.model(node) or {}
+        return FeedforwardModel(model["K"], model["a"], model["coulomb"])
 
     def _controlled_stop(self) -> None:
         """Quick-stop every drive (each brakes, then holds) and wait until they have."""
@@ -642,8 +650,7 @@ class Session:
         for node in self.drives.nodes:
             gains = self.profile.gains(node)
             if gains is not None:
-                self.drives.write_params(node,
-                                         {"setpoint_weight_p": gains["setpoint_weight_p"]})
+                self.drives.write_params(node, {k: gains[k] for k in TRACKING_WEIGHTS})
 
     # -- logging hooks -----------------------------------------------------------------------
 

@@ -26,6 +26,10 @@ class _VirtualTime:
         """Return virtual time, s."""
         return self._sim.now
 
+    def from_bus(self, timestamp: float) -> float:
+        """Return a frame's stamp: the virtual bus stamps in virtual time already."""
+        return timestamp
+
     def wait_until(self, t: float) -> None:
         """Run drives, joints and bus up to t, s."""
         self._sim.advance_to(t)

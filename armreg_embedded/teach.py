@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from armreg_embedded.drives import Feedback, SetPoint, sample_time
+from armreg_embedded.drives import Feedback, SetPoint
 from armreg_embedded.route import Route
 from armreg_embedded.typechecking import NodeId
 
@@ -51,7 +51,7 @@ class RouteRecorder:
         """Record one feedback frame (a feedback hook)."""
         trace = self._traces.get(node)
         if trace is not None:
-            trace.t.append(sample_time(feedback))
+            trace.t.append(feedback.sampled)
             trace.q.append(feedback.position)
 
     def travel(self) -> float:

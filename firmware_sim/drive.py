@@ -66,6 +66,7 @@ class _LoopState:
     derivative: float = 0.0
     last_derivative_input: float | None = None
     hold_position: float = 0.0
+    last_reference: float | None = None
 
 
 @dataclass
@@ -187,10 +188,27 @@ class DriveFirmware:
         name = _PARAM_NAMES.get(param_id)
         error = ParamError.UNKNOWN_PARAMETER if name is None else ParamError.OK
         if name is not None and operation is ParamOperation.WRITE:
+            beta = self.params["setpoint_weight_p"]
             error = self.params.write(name, float(frame.signals["value"]), self.state)
+            if error is ParamError.OK and name in _WEIGHTS:
+                self._rebase_weights(beta)
         value = self.params.values.get(name, 0.0) if name is not None else 0.0
         return [self._builder.build("PARAM_RESPONSE", self.node_id, now, param_id=param_id,
                                     operation=operation, value=value, error=error)]
+
+    def _rebase_weights(self, old_beta: float) -> None:
+        """Take new set-point weights without a bump.
+
+        Their origin moves to the present reference; the integrator takes over the part of
+        the proportional term that moved with it.
+        """
+        loop = self._loop
+        if loop.last_reference is None:
+            return
+        offset = loop.last_reference - loop.hold_position
+        loop.integral -= self.params["kp"] * (1.0 - old_beta) * offset
+        loop.hold_position = loop.last_reference
+        loop.last_derivative_input = None  # the D input jumps with the origin: no kick
 
     # -- state machine ----------------------------------------------------------------------
 
@@ -295,6 +313,7 @@ class DriveFirmware:
         p = self.params
         period = self.loop_period
         loop = self._loop
+        loop.last_reference = reference
         error = reference - self.position
         # Weights act on the set-point's change since the loop started, so enabling at any
         # angle is bumpless: beta r - y is read as beta (r - r0) - (y - r0).
@@ -402,3 +421,4 @@ _COMMAND_TABLE: dict[tuple[PowerState, DriveCommand], PowerState] = {
 }
 
 _PARAM_NAMES = protocol.value_table("PARAM_REQUEST", "param_id")
+_WEIGHTS = frozenset({"setpoint_weight_p", "setpoint_weight_d"})

@@ -15,9 +15,6 @@ from firmware_sim.drive import DriveFirmware
 from firmware_sim.hand import Hand, HandRoute
 from firmware_sim.plant import JointConfig, JointPhysics, PlantConfig
 
-#: The operator lets go of the arm this long after the end of the hand route, s.
-HAND_RELEASE = 0.5
-
 #: Where a joint rests at power-up without a hand route: at 0 deg, but at least this far, deg,
 #: from its hard stops.
 HOME_CLEARANCE = 10.0
@@ -51,6 +48,7 @@ class DriveRack:
         self.hand = Hand(hand_route, plant.hand) if hand_route is not None else None
         self.hand_started: float | None = None
         self.unplugged: set[int] = set()
+        self._led = False  # the hand has led the arm through a FREE drive
         self._next_tick = [0.0 for _ in self.drives]
 
     @property
@@ -82,6 +80,9 @@ class DriveRack:
         the joint then moves for one period under that output and the hand's push.
         """
         frames: list[can.Message] = []
+        free = [d.state is PowerState.ENABLED and d.mode is DriveMode.FREE for d in self.drives]
+        if self.hand is not None and self._led and not any(free):
+            self.hand.grips = False  # the drives took the arm back: the operator lets go
         for i, drive in enumerate(self.drives):
             while self._next_tick[i] <= now:
                 t = self._next_tick[i]
@@ -89,8 +90,9 @@ class DriveRack:
                 output = 0.0  # an unplugged drive has no power
                 if drive.node_id not in self.unplugged:
                     frames.extend(drive.tick(t, joint.encoder_counts))
-                    if drive.state is PowerState.ENABLED and drive.mode is DriveMode.FREE:
+                    if free[i]:
                         self.start_hand(t)
+                        self._led = True
                     output = drive.output_volts
                 period = drive.loop_period
                 joint.step(output, period, self._push(i, t, joint))
@@ -100,7 +102,5 @@ class DriveRack:
     def _push(self, index: int, t: float, joint: JointPhysics) -> float:
         if self.hand is None or self.hand_started is None:
             return 0.0
-        elapsed = t - self.hand_started
-        if elapsed > self.hand.route.duration + HAND_RELEASE:
-            self.hand.grips = False
-        return self.hand.push_volts(elapsed, index, joint.angle_deg, joint.velocity_dps)
+        return self.hand.push_volts(t - self.hand_started, index, joint.angle_deg,
+                                    joint.velocity_dps)

@@ -195,7 +195,7 @@ def test_small_step_with_friction_and_encoder(designs: dict[int, PidDesign], joi
     assert np.max(np.abs(u)) < SPEC.v_limit
     assert (y.max() - step) / step <= SPEC.pot + SPEC.pot_tolerance
     outside = np.nonzero(np.abs(y - step) > 0.02 * step)[0]
-    assert t[outside[-1] + 1] <= SPEC.ts + SPEC.ts_tolerance
+    assert t[outside[-1] + 1] <= SPEC.ts_limit
 
 
 @pytest.mark.parametrize("joint", list(PLANTS))
@@ -212,7 +212,7 @@ def test_saturating_step_settles_without_windup(designs: dict[int, PidDesign], j
     # At full voltage the joint approaches v K/a with time constant 1/a; the linear settling
     # follows. A wound-up integrator would add a slow overshoot on top.
     full_speed = (SPEC.v_limit - coulomb) * gain / a
-    bound = step / full_speed + 1.0 / a + SPEC.ts + SPEC.ts_tolerance
+    bound = step / full_speed + 1.0 / a + SPEC.ts_limit
     outside = np.nonzero(np.abs(y - step) > 0.02 * step)[0]
     assert t[outside[-1] + 1] <= bound
     # The integrator removes the friction's offset down to the encoder's resolution.

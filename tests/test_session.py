@@ -23,6 +23,10 @@ from firmware_sim.plant import load_plant
 PLANTS = Path(__file__).parent / "data" / "plants"
 #: P gains each test plant is identified with (chosen for the plant, as an integrator would).
 PLANT_P_GAINS = {"light": (0.2, 0.2, 0.25), "heavy": (0.5, 0.5, 0.6), "geared": (0.3, 0.5, 0.6)}
+#: Design specs of the test plants: the heavy arm's coarse encoder and 24 V supply cannot
+#: settle in 0.12 s at 1 kHz (the D term would put 12 V on the output per encoder count);
+#: 0.4 s keeps it to 5 V.
+PLANT_SPECS = {"light": DesignSpec(), "heavy": DesignSpec(ts=0.4), "geared": DesignSpec()}
 
 
 @dataclass
@@ -53,7 +57,7 @@ def identified(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Identified]
 def test_default_arm_identified_within_3_percent(identified: Identified) -> None:
     for joint in load_plant().joints:
         model = identified.fits[joint.node_id].require()
-        assert model.K == pytest.approx(joint.K, rel=0.03), joint.node_id
+        assert pytest.approx(joint.K, rel=0.03) == model.K, joint.node_id
         assert model.a == pytest.approx(joint.a, rel=0.03), joint.node_id
         assert model.coulomb == pytest.approx(joint.coulomb, rel=0.2)
         formula = identified.fits[joint.node_id].formula
@@ -105,7 +109,7 @@ def test_other_arms_identified_within_3_percent(name: str, tmp_path: Path) -> No
         fits = session.identify(plans)
     for joint in plant.joints:
         model = fits[joint.node_id].require()
-        assert model.K == pytest.approx(joint.K, rel=0.03), (name, joint.node_id)
+        assert pytest.approx(joint.K, rel=0.03) == model.K, (name, joint.node_id)
         assert model.a == pytest.approx(joint.a, rel=0.03), (name, joint.node_id)
 
 
@@ -114,7 +118,8 @@ def test_out_of_order_triggers_are_refused_with_their_reason(tmp_path: Path) -> 
         with pytest.raises(TransitionRefused, match="drives not discovered"):
             s.identify()
         s.start()
-        with pytest.raises(TransitionRefused, match=r"no identified model for joint\(s\) \[1, 2, 3\]"):
+        with pytest.raises(TransitionRefused,
+                           match=r"no identified model for joint\(s\) \[1, 2, 3\]"):
             s.design()
         with pytest.raises(TransitionRefused, match="no verified gains"):
             s.supervisor.playback("operator asked")
@@ -155,8 +160,8 @@ def test_a_blocked_joint_is_refused_and_changes_nothing(tmp_path: Path) -> None:
     assert not (tmp_path / "profile.json").exists()
 
 
-def test_cli_identify_then_design_from_the_stored_profile(tmp_path: Path,
-                                                         capsys: pytest.CaptureFixture[str]) -> None:
+def test_cli_identify_then_design_from_the_stored_profile(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     plant = str(PLANTS / "light.toml")
     gains = ",".join(f"{n}={g}" for n, g in enumerate(PLANT_P_GAINS["light"], start=1))
     assert main(["identify", "--plant", plant, "--p-gain", gains, "--data", str(tmp_path)]) == 0
