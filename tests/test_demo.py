@@ -1,0 +1,74 @@
+"""``armreg demo`` end to end, and a route taught there played back in a new process."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from armreg_embedded.cli import main
+from armreg_embedded.report import PAPER_TABLE2_RMS
+
+
+@dataclass
+class Demo:
+    folder: Path
+    result: dict[str, object]
+    out: str
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory: pytest.TempPathFactory) -> Demo:
+    folder = tmp_path_factory.mktemp("demo")
+    capture = pytest.MonkeyPatch()
+    lines: list[str] = []
+    capture.setattr("builtins.print", lambda *a, **k: lines.append(" ".join(map(str, a))))
+    try:
+        code = main(["demo", "--log-dir", str(folder), "--json", str(folder / "demo.json")])
+    finally:
+        capture.undo()
+    assert code == 0
+    return Demo(folder, json.loads((folder / "demo.json").read_text()), "\n".join(lines))
+
+
+def test_demo_json_has_the_fixed_keys_and_meets_the_accuracy(demo: Demo) -> None:
+    result = demo.result
+    assert {"joints", "sim_seconds", "wall_seconds", "log"} <= set(result)
+    joints = result["joints"]
+    assert isinstance(joints, list) and [j["node_id"] for j in joints] == [1, 2, 3]
+    for joint in joints:
+        assert set(joint["model"]) >= {"K", "a"} and set(joint["gains"]) >= {"kp", "ki", "kd"}
+        assert joint["rms_deg"] <= 0.05, joint
+        assert joint["max_err_deg"] <= 0.2, joint
+        # Feed-forward is what makes it that good: without it the error is larger.
+        assert joint["without_feedforward"]["rms_deg"] > joint["rms_deg"]
+    log = Path(str(result["log"]))
+    assert log.exists() and log.suffix == ".mcap"
+    assert not list(demo.folder.rglob("*.active"))
+
+
+def test_demo_prints_the_paper_beside_ours(demo: Demo) -> None:
+    for text in ("189/(s(s+24))", "569/(s(s+36))", "74/(s(s+14))",  # eq. 8
+                 "0.184/0/3.4e-05", "0.474/0.0322/8.6e-05",  # eq. 9
+                 "paper Table 2 RMS", "no overshoot", "IDLE -> IDENTIFY", "TEACH -> IDLE",
+                 "PLAYBACK -> IDLE"):
+        assert text in demo.out, text
+    for rms in PAPER_TABLE2_RMS.values():
+        assert f"{rms:g}" in demo.out
+
+
+def test_a_route_taught_in_one_process_plays_back_in_another(demo: Demo) -> None:
+    # The demo's folder is a data folder: profile.json and routes/ as `--data` expects.
+    run = subprocess.run(
+        [sys.executable, "-m", "armreg_embedded", "playback", "--route", "painting-pass",
+         "--data", str(demo.folder)], capture_output=True, text=True, timeout=300, check=False)
+    assert run.returncode == 0, run.stderr
+    assert "IDENTIFY" not in run.stdout and "gains from the profile downloaded" in run.stdout
+    assert "PLAYBACK -> IDLE" in run.stdout
+    rms = [float(line.split()[3]) for line in run.stdout.splitlines()
+           if line.strip().startswith(("1 ", "2 ", "3 ")) and "feed-forward" in line]
+    assert len(rms) == 3 and max(rms) <= 0.05
