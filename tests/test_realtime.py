@@ -1,0 +1,76 @@
+"""The simulated drives as their own real-time process, the host in another, over udp_multicast.
+
+Both run inside a network namespace made for the test, so no multicast leaves it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from tests.test_playback import _true_profile
+
+CHANNEL = "239.74.163.2"
+
+
+def _ip(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, check=False)
+
+
+@pytest.fixture
+def netns() -> Iterator[str]:
+    name = f"armreg-test-{os.getpid()}"
+    made = _ip("netns", "add", name)
+    if made.returncode != 0:
+        pytest.skip(f"cannot make a network namespace here: {made.stderr.strip()}")
+    try:
+        for args in (("link", "set", "lo", "up"), ("link", "set", "lo", "multicast", "on"),
+                     ("route", "add", "239.0.0.0/8", "dev", "lo")):
+            result = _ip("netns", "exec", name, "ip", *args)
+            if result.returncode != 0:
+                pytest.skip(f"cannot set up the namespace: {result.stderr.strip()}")
+        yield name
+    finally:
+        _ip("netns", "del", name)
+
+
+def test_host_designs_and_steps_the_drives_of_another_process(netns: str, tmp_path: Path) -> None:
+    _true_profile(tmp_path / "profile.json")
+    bus = ["--interface", "udp_multicast", "--channel", CHANNEL]
+    inside = ["ip", "netns", "exec", netns]
+    truth = tmp_path / "truth.mcap"
+    drives = subprocess.Popen(
+        [*inside, sys.executable, "-m", "firmware_sim", *bus, "--duration", "40",
+         "--log", str(truth)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        host = subprocess.run(
+            [*inside, sys.executable, "-m", "armreg_embedded", "design", *bus,
+             "--data", str(tmp_path), "--step-test"],
+            capture_output=True, text=True, timeout=120, check=False)
+    finally:
+        drives.terminate()
+        drives.wait(timeout=10)
+    assert host.returncode == 0, host.stderr
+    assert "drives [1, 2, 3] found on udp_multicast" in host.stdout
+    assert "verified and downloaded (read back)" in host.stdout
+    steps = host.stdout.split("steps on the arm:")[1].splitlines()[3:9]
+    linear = [line.split() for line in steps if float(line.split()[1]) < 30.0]
+    assert len(linear) == 3
+    for _, _, overshoot, settling, *_ in linear:
+        # Real time on a shared machine: allow a little for set-point timing jitter.
+        assert float(overshoot) <= 6.0 and float(settling) <= 0.14
+    # The simulator's ground truth saw the joints move in those steps.
+    with truth.open("rb") as stream:
+        angles = [m.data for _, _, m in make_reader(stream).iter_messages(topics=["/sim/truth"])]
+    assert len(angles) > 100
+    first, moved = json.loads(angles[0]), [json.loads(a) for a in angles]
+    travel = max(abs(m["joints"][0]["angle_deg"] - first["joints"][0]["angle_deg"])
+                 for m in moved)
+    assert travel > 1.0
