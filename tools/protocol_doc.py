@@ -15,6 +15,7 @@ from cantools.database.can import Message, Signal
 from crccheck.crc import Crc8SaeJ1850
 
 from armreg_embedded import protocol
+from armreg_embedded.docgen import add_doc_arguments, shown, write_or_check
 
 REPO = Path(__file__).resolve().parents[1]
 DBC_PATH = REPO / "dbc" / "armreg.dbc"
@@ -533,7 +534,7 @@ def render(load: BusLoad | None = None) -> str:
 
 
 def _shown(path: Path) -> str:
-    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
+    return shown(path, REPO)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -545,16 +546,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         Arguments without the program name; None reads ``sys.argv``.
     """
     parser = argparse.ArgumentParser(description=__doc__)
-    action = parser.add_mutually_exclusive_group()
-    action.add_argument("--write", action="store_true", help="write the doc")
-    action.add_argument("--check", action="store_true",
-                        help="exit 1 if the doc differs from what the DBC generates")
+    add_doc_arguments(parser, DOC_PATH, REPO, "the DBC")
     parser.add_argument("--load", action="store_true", help="print the bus-load table")
     parser.add_argument("--json", action="store_true", help="print the bus load as JSON")
-    parser.add_argument("--doc", type=Path, default=DOC_PATH,
-                        help=f"doc path (default {_shown(DOC_PATH)})")
     args = parser.parse_args(argv)
-    doc: Path = args.doc.resolve()
     try:
         # An installed (non-editable) package could carry an older DBC than the tree.
         if DBC_PATH.is_file() and DBC_PATH.read_text(encoding="utf-8") != protocol.dbc_text():
@@ -565,16 +560,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (DocError, protocol.ProtocolError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    if args.write:
-        doc.parent.mkdir(parents=True, exist_ok=True)
-        doc.write_text(text, encoding="utf-8")
-    elif args.check:
-        if not doc.is_file() or doc.read_text(encoding="utf-8") != text:
-            fix = "" if doc == DOC_PATH else f" --doc {args.doc}"
-            print(f"error: {_shown(doc)} differs from {_shown(DBC_PATH)}; "
-                  f"run python tools/protocol_doc.py --write{fix}", file=sys.stderr)
-            return 1
-    elif not (args.load or args.json):
+    status = write_or_check(args, text, DOC_PATH, "tools/protocol_doc.py",
+                            f"{_shown(args.doc.resolve())} differs from {_shown(DBC_PATH)}")
+    if status == 1:
+        return 1
+    if status is None and not (args.load or args.json):
         sys.stdout.write(text)
     if args.json:
         print(json.dumps(load.as_json(), indent=2))

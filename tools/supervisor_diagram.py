@@ -9,6 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from armreg_embedded import supervisor
+from armreg_embedded.docgen import add_doc_arguments, shown, write_or_check
 from armreg_embedded.supervisor import Guard, SupervisorState
 
 REPO = Path(__file__).resolve().parents[1]
@@ -134,10 +135,6 @@ def render() -> str:
     return "\n".join(lines) + "\n"
 
 
-def _shown(path: Path) -> str:
-    return str(path.relative_to(REPO)) if path.is_relative_to(REPO) else str(path)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; return the exit status.
 
@@ -147,32 +144,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         Arguments without the program name; None reads ``sys.argv``.
     """
     parser = argparse.ArgumentParser(description=__doc__)
-    action = parser.add_mutually_exclusive_group()
-    action.add_argument("--write", action="store_true", help="write the doc")
-    action.add_argument("--check", action="store_true",
-                        help="exit 1 if the doc differs from what the supervisor generates")
-    parser.add_argument("--doc", type=Path, default=DOC_PATH,
-                        help=f"doc path (default {_shown(DOC_PATH)})")
+    add_doc_arguments(parser, DOC_PATH, REPO, "the supervisor")
     args = parser.parse_args(argv)
-    doc: Path = args.doc.resolve()
     try:
         text = render()
     except DocError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    if args.write:
-        doc.parent.mkdir(parents=True, exist_ok=True)
-        doc.write_text(text, encoding="utf-8")
-    elif args.check:
-        if not doc.is_file() or doc.read_text(encoding="utf-8") != text:
-            fix = "" if doc == DOC_PATH else f" --doc {args.doc}"
-            print(f"error: {_shown(doc)} is out of date; "
-                  f"run python tools/supervisor_diagram.py --write{fix}", file=sys.stderr)
-            return 1
-    else:
+    status = write_or_check(args, text, DOC_PATH, "tools/supervisor_diagram.py",
+                            f"{shown(args.doc.resolve(), REPO)} is out of date")
+    if status is None:
         sys.stdout.write(text)
-    return 0
-
+        return 0
+    return status
 
 if __name__ == "__main__":
     sys.exit(main())
