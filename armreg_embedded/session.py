@@ -54,7 +54,7 @@ from armreg_embedded.playback import (
     prepare,
 )
 from armreg_embedded.profile import GAIN_KEYS, Profile
-from armreg_embedded.protocol import DriveCommand, DriveMode, PowerState
+from armreg_embedded.protocol import DriveCommand, DriveMode, FaultCode, PowerState
 from armreg_embedded.route import Route, RouteStore, check_name
 from armreg_embedded.session_log import SessionLog
 from armreg_embedded.supervisor import StateChange, Supervisor, SupervisorState
@@ -280,14 +280,42 @@ class Session:
         def cycle_done() -> bool:
             problem = self.drives.health_problem()
             if problem is not None:
-                self.supervisor.fault(problem)
-                self.note("error", f"{problem}: stopping")
+                self._react(problem)
                 raise PhaseError(problem)
             finished = step(self.clock.now())
             self._send_changed_setpoints()
             return finished
 
         self.drives.run_until(cycle_done, timeout, f"{self.supervisor.state.name} to finish")
+
+    def _react(self, problem: str) -> None:
+        """Take the supervisor to ESTOP (an E-stop seen by a drive) or FAULT."""
+        estopped = [n for n, c in self.drives.clients.items() if c.fault is FaultCode.ESTOP]
+        if estopped:
+            self.supervisor.estop(f"E-stop reported by drive(s) {estopped}")
+        else:
+            self.supervisor.fault(problem)
+        self.note("error", f"{problem}: stopping")
+
+    def estop(self, reason: str) -> None:
+        """Broadcast the E-stop: every drive stops under control and latches the fault."""
+        self.drives.estop()
+        self.supervisor.estop(reason)
+        self.note("error", f"E-stop: {reason}")
+        self.drives.run_for(0.3)
+
+    def reset(self, reason: str) -> None:
+        """Reset the drives' latched faults and, once none is left, return to IDLE.
+
+        Raises
+        ------
+        TransitionRefused
+            If a drive still reports a fault (the supervisor stays where it is).
+        """
+        for node in self.drives.nodes:
+            self.drives.command(node, DriveCommand.FAULT_RESET)
+        self.drives.run_until(lambda: self.drives.health_problem() is None, 0.5, None)
+        self.supervisor.reset(reason)
 
     def _send_changed_setpoints(self) -> None:
         if self.drives.streaming:

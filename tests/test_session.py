@@ -211,3 +211,73 @@ def test_profile_errors_name_file_and_key(tmp_path: Path) -> None:
                                 "joints": {"1": {"model": {"K": -1}, "gains": None}}}))
     with pytest.raises(ProfileError, match=r"p\.json: joint 1 model: K = -1 is out of range"):
         Profile.load(path)
+
+
+def test_estop_stops_everything_and_reset_returns_to_idle(tmp_path: Path) -> None:
+    with open_embedded() as connection, Session(connection, DataPaths.under(tmp_path)) as s:
+        assert isinstance(connection, EmbeddedConnection)
+        s.start()
+        s.estop("operator pressed the E-stop")
+        assert s.state is SupervisorState.ESTOP
+        assert all(d.state.name == "FAULT" and d.fault.name == "ESTOP"
+                   for d in connection.simulator.rack.drives)
+        s.reset("operator released the E-stop")
+        assert s.state is SupervisorState.IDLE and s.drives.health_problem() is None
+
+
+def test_an_estop_from_another_node_mid_phase_goes_to_estop(tmp_path: Path) -> None:
+    from armreg_embedded.protocol import FrameBuilder
+    with open_embedded() as connection, Session(connection, DataPaths.under(tmp_path)) as s:
+        assert isinstance(connection, EmbeddedConnection)
+        s.start()
+        pendant = connection.simulator.network.port("pendant")
+        press_at = connection.clock.now() + 1.0
+        pressed: list[bool] = []
+
+        def press(node: int, feedback: object) -> None:
+            if not pressed and connection.clock.now() > press_at:
+                pressed.append(True)
+                pendant.send(FrameBuilder().build("ESTOP", None, connection.clock.now(),
+                                                  source=1))
+
+        s.drives.feedback_hooks.append(press)
+        with pytest.raises(PhaseError, match="fault ESTOP"):
+            s.identify()
+        assert s.state is SupervisorState.ESTOP
+        assert "E-stop reported by drive(s) [1, 2, 3]" in s.supervisor.history[-1].reason
+        pendant.shutdown()
+
+
+def test_a_missing_drive_is_a_clear_error(tmp_path: Path) -> None:
+    with open_embedded() as connection, Session(connection, DataPaths.under(tmp_path)) as s:
+        assert isinstance(connection, EmbeddedConnection)
+        connection.simulator.rack.unplug(3)
+        with pytest.raises(RuntimeError, match=r"no answer from drive\(s\) \[3\]"):
+            s.start()
+
+
+def test_a_drive_built_from_another_dbc_is_refused(tmp_path: Path,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    from firmware_sim.drive import DriveFirmware
+
+    def foreign(self: DriveFirmware, now: float) -> object:
+        return self._builder.build("VERSION", self.node_id, now, fw_major=1, fw_minor=0,
+                                   fw_patch=0, protocol_version=1, dbc_hash=0x12345678)
+
+    monkeypatch.setattr(DriveFirmware, "_version_frame", foreign)
+    with open_embedded() as connection, Session(connection, DataPaths.under(tmp_path)) as s:
+        with pytest.raises(RuntimeError, match="drive 1 was built from another DBC"):
+            s.start()
+
+
+def test_the_papers_gains_can_be_loaded_for_comparison(identified: Identified,
+                                                       tmp_path: Path) -> None:
+    shutil.copy(identified.root / "profile.json", tmp_path / "profile.json")
+    with open_embedded() as connection, Session(connection, DataPaths.under(tmp_path)) as s:
+        s.start()
+        designs = s.design(paper_gains=True)
+        assert s.drives.read_param(3, "ki") == pytest.approx(0.0322, rel=1e-6)
+        # The paper's tuned PD/PID is far slower than the spec: the verification says so.
+        assert not any(d.verification.meets_spec for d in designs.values())
+    gains = Profile.load(tmp_path / "profile.json").gains(1)
+    assert gains is not None and gains["source"] == "paper eq. 9"
