@@ -19,3 +19,14 @@ def test_tool_is_clean(tool: list[str]) -> None:
     result = subprocess.run([sys.executable, "-m", *tool], cwd=ROOT, capture_output=True,
                             text=True, check=False)
     assert result.returncode == 0, result.stdout + result.stderr
+
+
+def test_every_package_ships() -> None:
+    import tomllib
+    config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    listed = set(config["packages"])
+    on_disk = {".".join(p.parent.relative_to(ROOT).parts)
+               for top in ("armreg_embedded", "firmware_sim")
+               for p in (ROOT / top).rglob("__init__.py")}
+    assert on_disk <= listed, f"add {sorted(on_disk - listed)} to [tool.setuptools] packages"
+    assert (ROOT / "dbc" / "armreg.dbc").is_file() and "armreg_embedded.dbc" in listed

@@ -265,9 +265,9 @@ def test_a_drive_built_from_another_dbc_is_refused(tmp_path: Path,
                                    fw_patch=0, protocol_version=1, dbc_hash=0x12345678)
 
     monkeypatch.setattr(DriveFirmware, "_version_frame", foreign)
-    with open_embedded() as connection, Session(connection, DataPaths.under(tmp_path)) as s:
-        with pytest.raises(RuntimeError, match="drive 1 was built from another DBC"):
-            s.start()
+    with open_embedded() as connection, Session(connection, DataPaths.under(tmp_path)) as s, \
+            pytest.raises(RuntimeError, match="drive 1 was built from another DBC"):
+        s.start()
 
 
 def test_the_papers_gains_can_be_loaded_for_comparison(identified: Identified,
