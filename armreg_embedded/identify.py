@@ -166,10 +166,6 @@ class Identification:
         """Return the set-point each joint should have now."""
         return {n: SetPoint(r.setpoint) for n, r in self._runs.items()}
 
-    def progress(self) -> dict[NodeId, tuple[int, int]]:
-        """Return per joint (steps recorded, steps planned)."""
-        return {n: (len(r.recorded), len(r.targets)) for n, r in self._runs.items()}
-
     def observe(self, node: NodeId, feedback: Feedback) -> None:
         """Record one feedback sample of a joint (called for every feedback frame)."""
         run = self._runs.get(node)

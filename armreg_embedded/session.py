@@ -205,6 +205,7 @@ class Session:
         self.discovered = False
         self._limits: dict[NodeId, JointLimits] = {}
         self._pending_setpoints: dict[NodeId, SetPoint] = {}
+        self._closed = False
 
     # -- lifecycle ---------------------------------------------------------------------------
 
@@ -223,12 +224,27 @@ class Session:
 
     def close(self) -> Path:
         """Leave the drives disabled, finish the log (idempotent); return the log's path."""
+        if self._closed:
+            return self.log.path
+        self._closed = True
+        self._note_rejections()
         try:
             if self.discovered and self.drives.health_problem() is None:
                 self.drives.bring_to(self.drives.nodes, PowerState.DISABLED)
         except DriveError as exc:
             self.note("warning", f"could not disable the drives: {exc}")
         return self.log.close()
+
+    def _note_rejections(self) -> None:
+        """Log the frames either side refused during the session (bad CRC, counter, …)."""
+        by_drive = {n: c.rejected_by_drive for n, c in self.drives.clients.items()
+                    if c.rejected_by_drive}
+        if self.drives.rejections:
+            reasons = sorted({r.reason.name for r in self.drives.rejections})
+            self.note("warning", f"the host rejected {len(self.drives.rejections)} frame(s): "
+                                 f"{', '.join(reasons)}")
+        if by_drive:
+            self.note("warning", f"drives rejected host frames: {by_drive}")
 
     def __enter__(self) -> Session:
         return self
