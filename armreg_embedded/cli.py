@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from armreg_embedded import __version__
-from armreg_embedded.subparsers import demo, design, identify, playback, teach
+from armreg_embedded.subparsers import demo, design, identify, log, playback, teach
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -16,7 +16,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     parser.add_argument("--version", action="version", version=f"armreg {__version__}")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in (demo, identify, design, teach, playback):
+    for module in (demo, identify, design, teach, playback, log):
         module.add_subparser(subparsers)
     args = parser.parse_args(argv)
     try:

@@ -47,8 +47,9 @@ FRAME_TIME = protocol.frame_bits(8) / protocol.bitrate()
 BURST_GAP = 5e-6
 
 #: The host cycle runs this long after the drives' feedback ticks, s, so that its own frames
-#: and the drives' feedback never wait for each other on the bus.
-CYCLE_PHASE = 0.0003
+#: and the drives' feedback (three FEEDBACK and at times three STATUS frames, 0.81 ms) never
+#: wait for each other on the bus; the host's burst (0.54 ms) ends before the next feedback.
+CYCLE_PHASE = 0.0009
 
 
 def first_tick_after(sent_at: float, tick_seen: float, loop_hz: float) -> float:
@@ -379,6 +380,7 @@ class DriveGroup:
                  PowerState.ENABLED: [DriveCommand.SHUTDOWN, DriveCommand.ENABLE]}[state]
         for node in nodes:
             client = self.clients[node]
+            client.setpoint = None  # a drive being enabled takes its own position as set-point
             if client.state is PowerState.FAULT:
                 raise DriveError(f"drive {node} is in FAULT ({client.fault.name})")
             if client.state is state and mode in (DriveMode.NONE, client.mode):

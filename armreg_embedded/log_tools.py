@@ -12,262 +12,37 @@ and :func:`compare_text`.
 from __future__ import annotations
 
 import csv
-import io
 import itertools
 import json
-import os
-import re
 import struct
-import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
 import matplotlib
 import numpy as np
-import zstandard
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
-from mcap.exceptions import McapError
-from mcap.opcode import Opcode
+from mcap.exceptions import InvalidMagic, McapError
 from mcap.reader import McapReader, make_reader
-from mcap.records import Attachment, Channel, DataEnd, Header, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
-from mcap.writer import Writer
+from mcap.records import Attachment, Metadata
 
 from armreg_embedded import protocol
 from armreg_embedded.fit import JointModel, StepResponse, predict_step
-from armreg_embedded.mcap_log import ACTIVE_SUFFIX, FLUSH_INTERVAL
+from armreg_embedded.mcap_log import ACTIVE_SUFFIX
 from armreg_embedded.protocol import ParamError
 from armreg_embedded.report import PAPER_EQ8_MODELS, PAPER_TABLE2_RMS, table
+from armreg_embedded.salvage import LogError
 from armreg_embedded.typechecking import NodeId
-
-_MAGIC = b"\x89MCAP0\r\n"
-#: Every MCAP record starts with its opcode (1 byte) and the length of its body (8 bytes).
-_RECORD_HEAD = struct.Struct("<BQ")
-
-#: A leftover younger than this, s, may still be written by a live session (its writer flushes
-#: every FLUSH_INTERVAL while it logs), so salvage_leftovers leaves it alone.
-LEFTOVER_MIN_AGE = 10.0 * FLUSH_INTERVAL
 
 #: Payloads and other short lists up to this many items become one CSV column per item.
 SHORT_LIST = 8
 
-JOINT_TOPIC = re.compile(r"^/joint/(\d+)/state$")
 
-
-class LogError(RuntimeError):
-    """A log that cannot be read, salvaged or analysed; the message says why, in one line."""
-
-
-# -- salvage -----------------------------------------------------------------------------------
-
-
-def _complete_length(stream: IO[bytes], size: int, name: str) -> int:
-    """Return how many leading bytes of a log hold whole records.
-
-    Only the record framing (opcode and body length) is read, so a record torn by a crash,
-    even inside its length field, never reaches the record parser; a finished file ends at
-    its footer (the closing magic is no record).
-    """
-    stream.seek(0)
-    if stream.read(len(_MAGIC)) != _MAGIC:
-        raise LogError(f"{name} is not an MCAP file (no MCAP magic at its start)")
-    end = len(_MAGIC)
-    while end + _RECORD_HEAD.size <= size:
-        stream.seek(end)
-        opcode, length = _RECORD_HEAD.unpack(stream.read(_RECORD_HEAD.size))
-        if end + _RECORD_HEAD.size + length > size:
-            break
-        end += _RECORD_HEAD.size + length
-        if opcode == Opcode.FOOTER:
-            break
-    return end
-
-
-class _Prefix(io.RawIOBase):
-    """The first ``length`` bytes of a stream, as a stream of their own."""
-
-    def __init__(self, stream: IO[bytes], length: int) -> None:
-        super().__init__()
-        self._stream = stream
-        self._left = length
-
-    def readable(self) -> bool:
-        return True
-
-    def readinto(self, buffer: Any) -> int:
-        data = self._stream.read(min(len(buffer), self._left))
-        buffer[: len(data)] = data
-        self._left -= len(data)
-        return len(data)
-
-
-def _complete_records(stream: IO[bytes], name: str) -> Iterator[Any]:
-    """Yield the data-section records of a possibly truncated log, in file order.
-
-    Stops at the first record that does not parse or fails its CRC (a torn or damaged
-    chunk): what comes after a damaged record cannot be trusted to belong to the session.
-    """
-    size = stream.seek(0, io.SEEK_END)
-    end = _complete_length(stream, size, name)
-    stream.seek(0)
-    reader = StreamReader(_Prefix(stream, end), validate_crcs=True)
-    try:
-        for record in reader.records:
-            if isinstance(record, DataEnd):
-                return  # the summary section after it only repeats what was read
-            yield record
-    except (McapError, ValueError, struct.error, zstandard.ZstdError):
-        return
-
-
-def _free_name(active: Path) -> Path:
-    """Return the final name of a leftover, or its ``.recovered`` variant when that exists."""
-    final = active.with_name(active.name[: -len(ACTIVE_SUFFIX)])
-    for candidate in (final, final.with_suffix(".recovered.mcap")):
-        if not candidate.exists():
-            return candidate
-    raise LogError(f"{final.name} and its .recovered variant both exist: move one away first")
-
-
-@dataclass
-class _Counts:
-    """Records written to a salvaged log, to check it against when it is read back."""
-
-    schemas: int = 0
-    channels: int = 0
-    messages: int = 0
-    metadata: int = 0
-    attachments: int = 0
-
-
-def _copy_records(source: IO[bytes], name: str, target: IO[bytes]) -> _Counts:
-    """Write every complete record of a leftover to a new, finished MCAP file."""
-    records = _complete_records(source, name)
-    header = next(records, None)
-    if not isinstance(header, Header):
-        raise LogError(f"{name} holds no complete MCAP header")
-    writer = Writer(target)
-    writer.start(profile=header.profile, library=header.library)
-    schema_ids: dict[int, int] = {}
-    channel_ids: dict[int, int] = {}
-    counts = _Counts()
-    for record in records:
-        if isinstance(record, Schema) and record.id not in schema_ids:
-            schema_ids[record.id] = writer.register_schema(record.name, record.encoding,
-                                                           record.data)
-            counts.schemas += 1
-        elif isinstance(record, Channel) and record.id not in channel_ids:
-            channel_ids[record.id] = writer.register_channel(
-                record.topic, record.message_encoding, schema_ids.get(record.schema_id, 0),
-                record.metadata)
-            counts.channels += 1
-        elif isinstance(record, Message) and record.channel_id in channel_ids:
-            writer.add_message(channel_ids[record.channel_id], record.log_time, record.data,
-                               record.publish_time, record.sequence)
-            counts.messages += 1
-        elif isinstance(record, Metadata):
-            writer.add_metadata(record.name, record.metadata)
-            counts.metadata += 1
-        elif isinstance(record, Attachment):
-            writer.add_attachment(record.create_time, record.log_time, record.name,
-                                  record.media_type, record.data)
-            counts.attachments += 1
-    writer.finish()  # type: ignore[no-untyped-call]  # mcap leaves it unannotated
-    return counts
-
-
-def _check_reads_back(path: Path, counts: _Counts) -> None:
-    """Read a salvaged log back in full (CRCs checked) and compare it with what was written."""
-    with open(path, "rb") as stream:
-        reader = make_reader(stream, validate_crcs=True)
-        summary = reader.get_summary()
-        messages = sum(1 for _ in reader.iter_messages(log_time_order=False))
-        found = _Counts(len(summary.schemas), len(summary.channels), messages,
-                        sum(1 for _ in reader.iter_metadata()),
-                        sum(1 for _ in reader.iter_attachments())) if summary else _Counts()
-    if found != counts:
-        raise LogError(f"{path.name} does not read back as written ({found} != {counts})")
-
-
-def salvage(active: Path) -> Path:
-    """Turn the ``.mcap.active`` leftover of a crashed session into a finished log.
-
-    Every complete record is kept (schemas, channels, messages, metadata, attachments); a
-    record torn by the crash and anything after it is dropped. The new log gets the name the
-    session would have given it (``.recovered.mcap`` if that exists). The leftover is removed
-    only once the new file is on disk and has been read back in full.
-
-    Parameters
-    ----------
-    active : Path
-        The leftover, ``….mcap.active``.
-
-    Returns
-    -------
-    Path
-        The salvaged log.
-
-    Raises
-    ------
-    LogError
-        If the file is no leftover, not MCAP, or holds nothing; it is then left as it was.
-    """
-    if not active.name.endswith(".mcap" + ACTIVE_SUFFIX):
-        raise LogError(f"{active} is not the leftover of a session log (….mcap{ACTIVE_SUFFIX})")
-    final = _free_name(active)
-    partial = final.with_name(final.name + ".part")
-    try:
-        with open(active, "rb") as source, open(partial, "wb") as target:
-            counts = _copy_records(source, active.name, target)
-            target.flush()
-            os.fsync(target.fileno())  # on disk before the only other copy goes
-        _check_reads_back(partial, counts)
-    except OSError as exc:
-        partial.unlink(missing_ok=True)
-        raise LogError(f"{active}: {exc.strerror or exc}") from None
-    except LogError:
-        partial.unlink(missing_ok=True)
-        raise
-    partial.replace(final)
-    active.unlink()
-    return final
-
-
-def salvage_leftovers(folder: Path, min_age_s: float = LEFTOVER_MIN_AGE,
-                      warn: Callable[[str], None] = lambda text: None) -> list[Path]:
-    """Salvage every ``*.mcap.active`` leftover in a folder.
-
-    A leftover changed within the last ``min_age_s`` may belong to a session that is still
-    running (another process logging to the same folder) and is left alone; one that cannot
-    be salvaged stays where it is and ``warn`` is told why.
-
-    Parameters
-    ----------
-    folder : Path
-        A session log folder (it need not exist).
-    min_age_s : float
-        Age, s since the last change, below which a leftover is taken to be live.
-    warn : callable
-        Receives one line per leftover that could not be salvaged.
-
-    Returns
-    -------
-    list of Path
-        The salvaged logs.
-    """
-    salvaged = []
-    now = time.time()
-    for active in sorted(folder.glob("*.mcap" + ACTIVE_SUFFIX)):
-        try:
-            if now - active.stat().st_mtime < min_age_s:
-                continue
-            salvaged.append(salvage(active))
-        except (LogError, OSError) as exc:
-            warn(f"leftover {active.name} not salvaged: {exc}")
-    return salvaged
+def _tabulate(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    """Format a table as the CLI does (report.table), or say there is nothing to show."""
+    return table(header, rows) if rows else "(none)"
 
 
 # -- reading -----------------------------------------------------------------------------------
@@ -358,6 +133,9 @@ class SessionLogFile:
                 raise LogError(f"{path} has no summary: not a finished log")
             self.metadata: list[Metadata] = list(self._reader.iter_metadata())
             self.attachments: list[Attachment] = list(self._reader.iter_attachments())
+        except InvalidMagic:
+            self._stream.close()
+            raise LogError(f"{path} is not an MCAP file") from None
         except (McapError, ValueError, struct.error) as exc:
             self._stream.close()
             raise LogError(f"{path} is not a readable MCAP log ({exc})") from None
@@ -408,11 +186,6 @@ class SessionLogFile:
             (TopicInfo(c.topic, schemas[c.schema_id].name if c.schema_id in schemas else "",
                        int(counts.get(c.id, 0)))
              for c in self._summary.channels.values()), key=lambda t: t.topic)
-
-    def joints(self) -> list[NodeId]:
-        """Return the node ids that have a ``/joint/N/state`` channel."""
-        return sorted(int(m.group(1)) for t in self.topics()
-                      if (m := JOINT_TOPIC.match(t.topic)))
 
     def messages(self, topics: Iterable[str] | None, start: int | None = None,
                  end: int | None = None, in_time_order: bool = True) -> Iterator[Logged]:
@@ -470,7 +243,7 @@ def session_models(log: SessionLogFile) -> tuple[dict[NodeId, dict[str, Any]], s
         return fits, "identified in this session"
     joints = _profile_joints(log)
     return ({int(n): j["model"] for n, j in joints.items() if j.get("model")},
-            "from the profile (not identified in this session)")
+            "from the profile, not identified in this session")
 
 
 def session_gains(log: SessionLogFile) -> tuple[dict[NodeId, dict[str, Any]], str]:
@@ -480,7 +253,7 @@ def session_gains(log: SessionLogFile) -> tuple[dict[NodeId, dict[str, Any]], st
         return designs, "designed in this session"
     joints = _profile_joints(log)
     return ({int(n): j["gains"] for n, j in joints.items() if j.get("gains")},
-            "from the profile (not designed in this session)")
+            "from the profile, not designed in this session")
 
 
 def _playback_label(report: dict[str, Any]) -> str:
@@ -512,6 +285,12 @@ def _drive_parameters(log: SessionLogFile, before: int) -> dict[NodeId, dict[str
     return found
 
 
+def _phases_table(log: SessionLogFile, stages: list[Phase]) -> str:
+    return _tabulate(["state", "start s", "duration s", "reason"],
+                     [[p.state, f"{log.seconds(p.start):.3f}", f"{p.duration_s:.3f}", p.reason]
+                      for p in stages])
+
+
 def info_text(log: SessionLogFile) -> str:
     """Describe a log: session, software, bus, duration, phases, topics, attachments."""
     meta = log.meta("armreg")
@@ -532,19 +311,15 @@ def info_text(log: SessionLogFile) -> str:
                  f"{log.message_count} messages")
     stages = phases(log)
     if stages:
-        lines += ["", "phases (s from the first message):",
-                  table(["state", "start s", "duration s", "reason"],
-                        [[p.state, f"{log.seconds(p.start):.3f}", f"{p.duration_s:.3f}",
-                          p.reason] for p in stages])]
-    lines += ["", "topics:", table(["topic", "schema", "messages"],
-                                   [[t.topic, t.schema, t.messages] for t in log.topics()])]
+        lines += ["", "phases (s from the first message):", _phases_table(log, stages)]
+    topics = [[t.topic, t.schema, t.messages] for t in log.topics()]
+    lines += ["", "topics:", _tabulate(["topic", "schema", "messages"], topics)]
     if log.attachments:
-        lines += ["", "attachments:", table(["name", "media type", "bytes"],
-                                            [[a.name, a.media_type, len(a.data)]
-                                             for a in log.attachments])]
+        attachments = [[a.name, a.media_type, len(a.data)] for a in log.attachments]
+        lines += ["", "attachments:", _tabulate(["name", "media type", "bytes"], attachments)]
     names = [m.name for m in log.metadata]
-    lines += ["", "metadata:   " + (", ".join(f"{n} ×{names.count(n)}" for n in dict.fromkeys(
-        names)) or "none")]
+    counted = ", ".join(f"{n} ×{names.count(n)}" for n in dict.fromkeys(names))
+    lines += ["", f"metadata     {counted or 'none'}"]
     return "\n".join(lines)
 
 
@@ -646,7 +421,8 @@ def _tracking(log: SessionLogFile, node: NodeId, phase: Phase) -> _Tracking:
     """Return a joint's logged position, set-point and error during a phase."""
     rows = [(m.log_time, m.data["position_deg"], m.data["setpoint_deg"], m.data["error_deg"])
             for m in log.messages([f"/joint/{node}/state"], phase.start, phase.end)]
-    t, position, setpoint, error = (np.array(c, dtype=float) for c in zip(*rows, strict=True))
+    # None (no set-point yet) becomes NaN, which the plots leave out.
+    t, position, setpoint, error = np.array(rows, dtype=float).reshape(-1, 4).T
     return _Tracking((t - phase.start) / 1e9, position, setpoint, error)
 
 
@@ -702,8 +478,8 @@ def _models_table(models: dict[NodeId, dict[str, Any]],
                      f"{model.get('coulomb', 0.0):.3f}", fit.get("worst_nrmse_pct"),
                      formula.get("K"), formula.get("a"),
                      None if paper is None else f"{paper[0]:g}/(s(s+{paper[1]:g}))"])
-    return table(["joint", "K deg/s²/V", "a 1/s", "coulomb V", "worst NRMSE %",
-                  "K (formula)", "a (formula)", "paper eq. 8"], rows)
+    return _tabulate(["joint", "K deg/s²/V", "a 1/s", "coulomb V", "worst NRMSE %",
+                      "K (formula)", "a (formula)", "paper eq. 8"], rows)
 
 
 def _gains_table(gains: dict[NodeId, dict[str, Any]]) -> str:
@@ -715,8 +491,8 @@ def _gains_table(gains: dict[NodeId, dict[str, Any]]) -> str:
                      v.get("overshoot_pct"), v.get("settling_time_s"), v.get("gain_margin_db"),
                      v.get("phase_margin_deg"),
                      None if not v else ("yes" if not v.get("failures") else "no")])
-    return table(["joint", "kp V/deg", "ki V/(deg s)", "kd V s/deg", "beta", "Tf ms", "loop Hz",
-                  "overshoot %", "ts 2% s", "GM dB", "PM deg", "meets spec"], rows)
+    return _tabulate(["joint", "kp V/deg", "ki V/(deg s)", "kd V s/deg", "beta", "Tf ms",
+                      "loop Hz", "overshoot %", "ts 2% s", "GM dB", "PM deg", "meets spec"], rows)
 
 
 def _tracking_table(reports: list[dict[str, Any]]) -> str:
@@ -726,8 +502,8 @@ def _tracking_table(reports: list[dict[str, Any]]) -> str:
             rows.append([_playback_label(report), j["node_id"], j["rms_deg"], j["max_err_deg"],
                          j["rms_taught_deg"], j["max_taught_deg"],
                          PAPER_TABLE2_RMS.get(j["node_id"])])
-    return table(["playback", "joint", "RMS deg", "max deg", "RMS vs taught deg",
-                  "max vs taught deg", "paper Table 2 RMS deg"], rows)
+    return _tabulate(["playback", "joint", "RMS deg", "max deg", "RMS vs taught deg",
+                      "max vs taught deg", "paper Table 2 RMS deg"], rows)
 
 
 def _block(text: str) -> str:
@@ -778,9 +554,9 @@ def _playback_section(log: SessionLogFile, stages: list[Phase], out: Path) -> li
         return [*md, "No playback in this session."]
     per_joint: dict[NodeId, list[tuple[str, _Tracking, dict[str, Any]]]] = {}
     for report in reports:
-        # A report is logged inside its PLAYBACK phase, before the change that ends it.
-        phase = next(p for p in stages
-                     if p.state == "PLAYBACK" and p.start <= report.log_time <= p.end)
+        # A report is logged at the end of its PLAYBACK phase, at the very time the next
+        # one may begin: its phase is the last one that began before it.
+        phase = [p for p in stages if p.state == "PLAYBACK" and p.start < report.log_time][-1]
         for joint in report.data["joints"]:
             per_joint.setdefault(joint["node_id"], []).append(
                 (_playback_label(report.data), _tracking(log, joint["node_id"], phase), joint))
@@ -789,11 +565,12 @@ def _playback_section(log: SessionLogFile, stages: list[Phase], out: Path) -> li
            "against the taught route at the same point of the path), beside the paper's "
            "Table 2.", "", _block(_tracking_table([r.data for r in reports])), "",
            "The figures show each whole PLAYBACK phase (approach, route, settling) as "
-           "logged in `/joint/N/state`. The logged error is the commanded set-point in "
-           "force minus the position: that set-point was computed in the host cycle before "
-           "the sample, about 1.5 ms earlier on the path, so the curve also carries speed × "
-           "1.5 ms and is larger than the report's error; for the first few tens of ms it "
-           "is the host's last set-point from before the phase (the drive holds where it "
+           "logged in `/joint/N/state`. The logged error is the commanded set-point in force "
+           "when the host took the sample in, minus the position. That set-point is up to "
+           "about 1.5 ms of path away from the sample (earlier or later, depending on where "
+           "the joint's frame falls in the bus cycle), so the curve also carries speed × "
+           "that offset and is larger than the report's error; for the first few tens of ms "
+           "it is the host's last set-point from before the phase (the drive holds where it "
            "was enabled).", ""]
     return md + _figures([_plot_playback(n, r, out) for n, r in sorted(per_joint.items())])
 
@@ -826,9 +603,7 @@ def write_report(log: SessionLogFile, out: Path) -> Path:
           f"{meta.get('bus', '–')}; armreg {meta.get('software_version', '–')}, DBC sha256 "
           f"`{meta.get('dbc_sha256', '–')[:16]}…`; {(log.end - log.start) / 1e9:.1f} s of "
           "the session clock.", "", "## Phases", "",
-          _block(table(["state", "start s", "duration s", "reason"],
-                       [[p.state, f"{log.seconds(p.start):.3f}", f"{p.duration_s:.3f}",
-                         p.reason] for p in stages])), "",
+          _block(_phases_table(log, stages)), "",
           *_identification_section(log, stages, out), "",
           "## Design", "", f"Gains ({gain_source}):", "", _block(_gains_table(gains)), "",
           *_playback_section(log, stages, out)]
@@ -846,6 +621,7 @@ def _flatten(record: dict[str, Any], prefix: str = "") -> tuple[dict[str, Any],
 
     Nested objects become dotted columns, short lists (up to SHORT_LIST items, like a CAN
     payload) one column per item ``name[i]``; longer lists are returned apart as series.
+    Booleans become 0 and 1, which plotting tools read as numbers.
     """
     cells: dict[str, Any] = {}
     series: dict[str, list[Any]] = {}
@@ -858,10 +634,10 @@ def _flatten(record: dict[str, Any], prefix: str = "") -> tuple[dict[str, Any],
         elif isinstance(value, list) and len(value) > SHORT_LIST:
             series[name] = value
         elif isinstance(value, list):
-            cells.update({f"{name}[{i}]": v for i, v in enumerate(value)
-                          if not isinstance(v, dict | list)})
+            cells.update({f"{name}[{i}]": int(v) if isinstance(v, bool) else v
+                          for i, v in enumerate(value) if not isinstance(v, dict | list)})
         else:
-            cells[name] = value
+            cells[name] = int(value) if isinstance(value, bool) else value  # plottable
     return cells, series
 
 
@@ -912,20 +688,27 @@ class _TopicCsv:
         self.path = path
         self.columns: dict[str, int] = {}
         self.rows = 0
+        # Messages of a topic mostly share their fields: their cell positions are kept.
+        self._layouts: dict[tuple[str, ...], list[int]] = {}
         self._body_path = path.with_name(path.name + ".part")
         self._body = open(self._body_path, "w", newline="", encoding="utf-8")  # noqa: SIM115
         self._writer = csv.writer(self._body)
 
     def add(self, row: dict[str, Any]) -> None:
-        for key in row:
-            self.columns.setdefault(key, len(self.columns))
-        cells: list[Any] = [""] * len(self.columns)
-        for key, value in row.items():
-            cells[self.columns[key]] = value
+        """Append one message's row (column name to value)."""
+        fields = tuple(row)
+        layout = self._layouts.get(fields)
+        if layout is None:
+            layout = [self.columns.setdefault(key, len(self.columns)) for key in fields]
+            self._layouts[fields] = layout
+        cells: list[Any] = [""] * (max(layout) + 1)
+        for position, value in zip(layout, row.values(), strict=True):
+            cells[position] = value
         self._writer.writerow(cells)
         self.rows += 1
 
     def finish(self) -> Path:
+        """Write the CSV with its header and remove the body file; return its path."""
         self._body.close()
         width = len(self.columns)
         with open(self._body_path, newline="", encoding="utf-8") as body:
@@ -1038,4 +821,4 @@ def compare_text(a: SessionLogFile, b: SessionLogFile) -> str:
                 rows.append([what, node, key, x, y, _difference(x, y)])
     names = [f"A {a.meta('armreg').get('session', a.path.name)}",
              f"B {b.meta('armreg').get('session', b.path.name)}"]
-    return table(["what", "joint", "quantity", *names, "B vs A %"], rows)
+    return _tabulate(["what", "joint", "quantity", *names, "B vs A %"], rows)

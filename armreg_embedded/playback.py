@@ -207,6 +207,29 @@ class _PathClock:
         return self.tau
 
 
+@dataclass(frozen=True)
+class TrackingSample:
+    """One feedback sample during playback.
+
+    Attributes
+    ----------
+    t : float
+        When the drive took it, s.
+    stage : str
+        approach, route or settle.
+    position_deg, reference_deg : float
+        The joint and the reference the drive followed then, deg.
+    taught_deg : float or None
+        The raw taught route at the same point of the path (route stage only), deg.
+    """
+
+    t: float
+    stage: str
+    position_deg: float
+    reference_deg: float
+    taught_deg: float | None
+
+
 @dataclass
 class JointReport:
     """Tracking of one joint over the route (approach and settling excluded).
@@ -341,8 +364,13 @@ class Playback:
         """True once the goal is reached (or the playback was stopped)."""
         return self.stage is Stage.DONE
 
-    def observe(self, node: NodeId, feedback: Feedback) -> None:
-        """Check a feedback sample against the path and keep it for the report (a hook).
+    def observe(self, node: NodeId, feedback: Feedback) -> TrackingSample | None:
+        """Check a feedback sample against the path and keep it for the report.
+
+        Returns
+        -------
+        TrackingSample or None
+            The sample against its references, or None if it is not this playback's.
 
         Raises
         ------
@@ -350,7 +378,7 @@ class Playback:
             If the joint is further from its reference than the path tolerance.
         """
         if node not in self._samples or not self._history:
-            return
+            return None
         t = feedback.sampled
         stage, tau = self._stage_at(t)
         move = self._moves.get(stage)
@@ -362,15 +390,18 @@ class Playback:
             raise PlaybackError(f"joint {node} is {error:+.2f} deg off its path during the "
                                 f"{stage.value} (tolerance {self.tolerance:g} deg)")
         self._last[node] = abs(error)
+        taught = None
         if stage is Stage.ROUTE:
             samples = self._samples[node]
             route_time = self.route.t[0] + tau / self.trajectory.scale
+            taught = float(self.route.at(route_time)[0, column])
             samples.t.append(t)
             samples.y.append(feedback.position)
             samples.ref.append(float(reference))
-            samples.taught.append(float(self.route.at(route_time)[0, column]))
+            samples.taught.append(taught)
         elif stage is Stage.SETTLE:
             self._check_settled(t)
+        return TrackingSample(t, stage.value, feedback.position, float(reference), taught)
 
     def _check_settled(self, t: float) -> None:
         close = len(self._last) == len(self.nodes) and max(self._last.values()) < SETTLE_BAND

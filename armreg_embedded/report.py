@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import TYPE_CHECKING
 
 from armreg_embedded.design import (
     PAPER_EQ9_GAINS,
@@ -12,8 +13,10 @@ from armreg_embedded.design import (
     pole_placement_gains,
 )
 from armreg_embedded.fit import FitResult
-from armreg_embedded.session import PlaybackResult
 from armreg_embedded.typechecking import NodeId
+
+if TYPE_CHECKING:  # the session imports this module's tables' users; no cycle at run time
+    from armreg_embedded.session import PlaybackResult
 
 #: The paper's identified models, eq. 8: K [deg/s² per V], a [1/s].
 PAPER_EQ8_MODELS: dict[NodeId, tuple[float, float]] = {1: (189.0, 24.0), 2: (569.0, 36.0),
@@ -30,7 +33,7 @@ def table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
         return "–" if value is None else str(value)
 
     cells = [[cell(v) for v in row] for row in rows]
-    widths = [max(len(h), *(len(r[i]) for r in cells)) for i, h in enumerate(header)]
+    widths = [max([len(h)] + [len(r[i]) for r in cells]) for i, h in enumerate(header)]
     lines = ["  ".join(h.rjust(w) for h, w in zip(header, widths, strict=True))]
     lines.append("  ".join("-" * w for w in widths))
     lines += ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in cells]

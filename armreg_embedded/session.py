@@ -56,6 +56,7 @@ from armreg_embedded.playback import (
 from armreg_embedded.profile import GAIN_KEYS, Profile
 from armreg_embedded.protocol import DriveCommand, DriveMode, FaultCode, PowerState
 from armreg_embedded.route import Route, RouteStore, check_name
+from armreg_embedded.salvage import salvage_leftovers
 from armreg_embedded.session_log import SessionLog
 from armreg_embedded.supervisor import StateChange, Supervisor, SupervisorState
 from armreg_embedded.teach import STILL_BAND, STILL_TIME, Jogger, RouteRecorder
@@ -192,6 +193,8 @@ class Session:
         self.clock = connection.clock
         self.paths = paths
         self.say = say
+        for salvaged in salvage_leftovers(paths.logs, warn=say):
+            say(f"salvaged the log of an interrupted session: {salvaged}")
         self.log = SessionLog(paths.logs, connection.description)
         self.profile = Profile.load_or_empty(paths.profile)
         self.log.profile(self.profile.to_json())
@@ -206,6 +209,7 @@ class Session:
         self._limits: dict[NodeId, JointLimits] = {}
         self._pending_setpoints: dict[NodeId, SetPoint] = {}
         self._closed = False
+        self._tracking_hook: Callable[[NodeId, Feedback], None] | None = None
 
     # -- lifecycle ---------------------------------------------------------------------------
 
@@ -637,7 +641,7 @@ class Session:
         models = {n: self._feedforward_model(n) for n in nodes} if feedforward else None
         lead = 0.5 * period + 0.5 / self._limits[nodes[0]].loop_hz
         run = Playback(route, trajectory, move, nodes, models, tolerance, lead)
-        self.drives.feedback_hooks.append(run.observe)
+        self.drives.feedback_hooks.append(self._tracked(run))
         self.drives.streaming = True
         try:
             self.run(lambda now: self._playback_step(run, now, operator))
@@ -658,10 +662,24 @@ class Session:
         self.supervisor.finish(f"playback of {name!r} done")
         return result
 
+    def _tracked(self, run: Playback) -> Callable[[NodeId, Feedback], None]:
+        """Return the feedback hook that checks the path and logs every tracked sample."""
+        def track(node: NodeId, feedback: Feedback) -> None:
+            sample = run.observe(node, feedback)
+            if sample is not None:
+                self.log.record("/playback/tracking", "armreg.TrackingSample",
+                                "One feedback sample of a joint during playback, against the "
+                                "reference the drive followed at that instant and the taught "
+                                "route at the same point of the path.", feedback.sampled,
+                                {"node_id": node, **vars(sample)})
+
+        self._tracking_hook = track
+        return track
+
     def _detach(self, run: Playback) -> None:
         self.drives.streaming = False
-        if run.observe in self.drives.feedback_hooks:
-            self.drives.feedback_hooks.remove(run.observe)
+        if self._tracking_hook in self.drives.feedback_hooks:
+            self.drives.feedback_hooks.remove(self._tracking_hook)
 
     def _playback_step(self, run: Playback, now: float,
                        operator: Callable[[float, Playback], None] | None) -> bool:

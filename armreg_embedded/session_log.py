@@ -81,6 +81,7 @@ class SessionLog:
             "software_version": __version__, "dbc_sha256": protocol.dbc_sha256(),
             "protocol_version": str(protocol.protocol_version()), "bus": bus,
             "host": socket.gethostname(),
+            "time_origin_ns": str(self.mcap.time_origin_ns),
         })
         self.mcap.attachment("armreg.dbc", "text/x-dbc", protocol.dbc_text().encode("utf-8"))
 

@@ -7,16 +7,14 @@ import sys
 from pathlib import Path
 
 from armreg_embedded.log_tools import (
-    LogError,
     SessionLogFile,
     compare_text,
     export_candump,
     export_csv,
     info_text,
-    salvage,
-    salvage_leftovers,
     write_report,
 )
+from armreg_embedded.salvage import LogError, salvage, salvage_leftovers
 
 
 def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
