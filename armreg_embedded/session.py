@@ -8,6 +8,7 @@ heartbeats sends the supervisor to FAULT and stops the phase) and logs what happ
 from __future__ import annotations
 
 import datetime
+import json
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -223,6 +224,9 @@ class Session:
                 v_max=read(node, "voltage_limit"), loop_hz=read(node, "loop_rate"),
                 min_deg=read(node, "position_min"), max_deg=read(node, "position_max"))
         self.discovered = True
+        self.log.metadata("drives", {
+            f"drive{n}": json.dumps(c.version, sort_keys=True) for n, c in
+            self.drives.clients.items()})
         self.note("info", f"drives {list(self.drives.nodes)} found on "
                           f"{self.connection.description}")
 

@@ -120,6 +120,10 @@ class SessionLog:
             "timestamp": {"sec": stamp // 1_000_000_000, "nsec": stamp % 1_000_000_000},
             "level": LEVELS[level], "message": text, "name": name, "file": "", "line": 0})
 
+    def metadata(self, name: str, values: dict[str, str]) -> None:
+        """Write a metadata record (e.g. the drives' versions)."""
+        self.mcap.metadata(name, values)
+
     def profile(self, profile: dict[str, Any]) -> None:
         """Record the profile in force as metadata."""
         self.mcap.metadata("profile", {"json": json.dumps(profile, sort_keys=True)})

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -9,7 +10,9 @@ from typing import Any
 
 import can
 
+from armreg_embedded import protocol
 from armreg_embedded.mcap_log import McapLog
+from firmware_sim.drive import FIRMWARE_VERSION
 from firmware_sim.rack import DriveRack
 
 #: Ground truth is logged at this period, s.
@@ -64,7 +67,13 @@ def run_realtime(rack: DriveRack, bus: can.BusABC, duration: float | None = None
     Frames are handled as they arrive; drive ticks run on schedule, catching up if the
     process was held up. Waiting happens only in ``bus.recv``, never in control code.
     """
-    log = McapLog(truth_log) if truth_log is not None else None
+    log = McapLog(truth_log, profile="armreg") if truth_log is not None else None
+    if log is not None:
+        major, minor, patch = FIRMWARE_VERSION
+        log.metadata("armreg-sim", {
+            "firmware_version": f"{major}.{minor}.{patch}", "dbc_sha256": protocol.dbc_sha256(),
+            "plant": rack.plant.source,
+            "joints": json.dumps([vars(j) for j in rack.plant.joints])})
     start = time.monotonic()
     next_truth = 0.0
     try:

@@ -68,7 +68,11 @@ def test_host_designs_and_steps_the_drives_of_another_process(netns: str, tmp_pa
         assert float(overshoot) <= 6.0 and float(settling) <= 0.14
     # The simulator's ground truth saw the joints move in those steps.
     with truth.open("rb") as stream:
-        angles = [m.data for _, _, m in make_reader(stream).iter_messages(topics=["/sim/truth"])]
+        reader = make_reader(stream)
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        angles = [m.data for _, _, m in reader.iter_messages(topics=["/sim/truth"])]
+    assert meta["armreg-sim"]["plant"] == "built-in"
+    assert json.loads(meta["armreg-sim"]["joints"])[1]["K"] == 569.0
     assert len(angles) > 100
     first, moved = json.loads(angles[0]), [json.loads(a) for a in angles]
     travel = max(abs(m["joints"][0]["angle_deg"] - first["joints"][0]["angle_deg"])
