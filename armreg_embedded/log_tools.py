@@ -418,9 +418,19 @@ class _Tracking:
 
 
 def _tracking(log: SessionLogFile, node: NodeId, phase: Phase) -> _Tracking:
-    """Return a joint's logged position, set-point and error during a phase."""
-    rows = [(m.log_time, m.data["position_deg"], m.data["setpoint_deg"], m.data["error_deg"])
-            for m in log.messages([f"/joint/{node}/state"], phase.start, phase.end)]
+    """Return a joint's position, reference and error during a playback phase.
+
+    The playback's own samples (``/playback/tracking``: the reference the drive followed at
+    each sample's instant) when the log has them; else the joint states, whose set-point is
+    the last one commanded and so carries speed × the frame's timing as well.
+    """
+    tracked = [(m.log_time, m.data["position_deg"], m.data["reference_deg"],
+                m.data["reference_deg"] - m.data["position_deg"])
+               for m in log.messages(["/playback/tracking"], phase.start, phase.end)
+               if m.data["node_id"] == node]
+    rows = tracked or [
+        (m.log_time, m.data["position_deg"], m.data["setpoint_deg"], m.data["error_deg"])
+        for m in log.messages([f"/joint/{node}/state"], phase.start, phase.end)]
     # None (no set-point yet) becomes NaN, which the plots leave out.
     t, position, setpoint, error = np.array(rows, dtype=float).reshape(-1, 4).T
     return _Tracking((t - phase.start) / 1e9, position, setpoint, error)
@@ -458,7 +468,7 @@ def _plot_playback(node: NodeId, runs: list[tuple[str, _Tracking, dict[str, Any]
             bottom.text(0.01, 0.03, f"{outside} samples beyond the range shown (largest "
                         f"|error| {np.abs(errors).max():.3g} deg)", transform=bottom.transAxes,
                         fontsize="small")
-    bottom.set_ylabel("logged set-point − position, deg")
+    bottom.set_ylabel("reference − position, deg")
     bottom.set_xlabel("time from the start of the playback phase, s")
     bottom.legend(fontsize="small", loc="upper center", bbox_to_anchor=(0.5, -0.2))
     path = out / f"playback_joint{node}.png"
@@ -564,14 +574,12 @@ def _playback_section(log: SessionLogFile, stages: list[Phase], out: Path) -> li
            "against the reference at each feedback sample, route stage only; *vs taught*: "
            "against the taught route at the same point of the path), beside the paper's "
            "Table 2.", "", _block(_tracking_table([r.data for r in reports])), "",
-           "The figures show each whole PLAYBACK phase (approach, route, settling) as "
-           "logged in `/joint/N/state`. The logged error is the commanded set-point in force "
-           "when the host took the sample in, minus the position. That set-point is up to "
-           "about 1.5 ms of path away from the sample (earlier or later, depending on where "
-           "the joint's frame falls in the bus cycle), so the curve also carries speed × "
-           "that offset and is larger than the report's error; for the first few tens of ms "
-           "it is the host's last set-point from before the phase (the drive holds where it "
-           "was enabled).", ""]
+           "The figures show each whole PLAYBACK phase (approach, route, settling): the "
+           "position and, below, the reference the drive was following at each feedback "
+           "sample minus the position (`/playback/tracking`; an encoder count is 0.0035 deg "
+           "on joints 1 and 2 of the paper's arm). Logs from before that topic existed show "
+           "the last commanded set-point from `/joint/N/state` instead, which also carries "
+           "speed × the frame's timing.", ""]
     return md + _figures([_plot_playback(n, r, out) for n, r in sorted(per_joint.items())])
 
 

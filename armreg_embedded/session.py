@@ -496,6 +496,7 @@ class Session:
         """
         if node not in self.verified_gains:
             raise DriveError(f"drive {node} has no verified gains: run design first")
+        self.supervisor.design(f"step test of joint {node}: {amplitude_deg:.3g} deg")
         self.drives.bring_to([node], PowerState.ENABLED, DriveMode.POSITION)
         start = self._position(node)
         samples: list[Feedback] = []
@@ -519,7 +520,13 @@ class Session:
             self._pending_setpoints = {}
         self.drives.bring_to([node], PowerState.READY)
         out = [f for f in samples if t0 <= f.sampled <= t0 + duration_s]
-        return StepCheck.measure(node, amplitude_deg, start, t0, out)
+        check = StepCheck.measure(node, amplitude_deg, start, t0, out)
+        self.log.record("/design/step_test", "armreg.StepTest",
+                        "A step of one joint on the arm under its downloaded gains.",
+                        self.clock.now(), {k: v for k, v in vars(check).items()})
+        self.supervisor.finish(f"step test of joint {node}: overshoot "
+                               f"{check.overshoot_pct:.2f} %, ts {check.settling_time_s:.3f} s")
+        return check
 
     def load_gains(self) -> None:
         """Download the profile's gains to the drives and read them back."""

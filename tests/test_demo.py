@@ -72,3 +72,28 @@ def test_a_route_taught_in_one_process_plays_back_in_another(demo: Demo) -> None
     rms = [float(line.split()[3]) for line in run.stdout.splitlines()
            if line.strip().startswith(("1 ", "2 ", "3 ")) and "feed-forward" in line]
     assert len(rms) == 3 and max(rms) <= 0.05
+
+
+def test_the_demo_log_reads_back_and_validates(demo: Demo) -> None:
+    import jsonschema  # type: ignore[import-untyped]
+    from mcap.reader import make_reader
+
+    checked: dict[str, int] = {}
+    with Path(str(demo.result["log"])).open("rb") as stream:
+        reader = make_reader(stream)
+        validators = {}
+        for schema, channel, message in reader.iter_messages():
+            if checked.get(channel.topic, 0) >= 300:  # every channel, the first 300 messages
+                continue
+            if channel.topic not in validators:
+                assert channel.message_encoding == "json" and schema is not None
+                parsed = json.loads(schema.data)
+                assert schema.encoding == "jsonschema" and parsed["title"] == schema.name
+                validators[channel.topic] = jsonschema.Draft202012Validator(parsed)
+            validators[channel.topic].validate(json.loads(message.data))
+            checked[channel.topic] = checked.get(channel.topic, 0) + 1
+        names = {m.name for m in reader.iter_metadata()}
+    assert {"/can/rx", "/can/tx", "/supervisor/state", "/joint/1/state", "/identify/step",
+            "/identify/fit", "/design", "/teach/route", "/playback/tracking",
+            "/playback/report", "/log"} <= set(checked)
+    assert {"armreg", "profile", "drives"} <= names

@@ -44,7 +44,8 @@ def netns() -> Iterator[str]:
 def test_host_designs_and_steps_the_drives_of_another_process(netns: str, tmp_path: Path) -> None:
     _true_profile(tmp_path / "profile.json")
     bus = ["--interface", "udp_multicast", "--channel", CHANNEL]
-    inside = ["ip", "netns", "exec", netns]
+    # Real-time processes on a machine the other tests keep busy: give them the CPU first.
+    inside = ["ip", "netns", "exec", netns, "nice", "-n", "-10"]
     truth = tmp_path / "truth.mcap"
     drives = subprocess.Popen(
         [*inside, sys.executable, "-m", "firmware_sim", *bus, "--duration", "40",
@@ -57,7 +58,8 @@ def test_host_designs_and_steps_the_drives_of_another_process(netns: str, tmp_pa
     finally:
         drives.terminate()
         drives.wait(timeout=10)
-    assert host.returncode == 0, host.stderr
+    report = f"host stdout:\n{host.stdout}\nhost stderr:\n{host.stderr}"
+    assert host.returncode == 0, report
     assert "drives [1, 2, 3] found on udp_multicast" in host.stdout
     assert "verified and downloaded (read back)" in host.stdout
     steps = host.stdout.split("steps on the arm:")[1].splitlines()[3:9]
@@ -65,7 +67,7 @@ def test_host_designs_and_steps_the_drives_of_another_process(netns: str, tmp_pa
     assert len(linear) == 3
     for _, _, overshoot, settling, *_ in linear:
         # Real time on a shared machine: allow a little for set-point timing jitter.
-        assert float(overshoot) <= 6.0 and float(settling) <= 0.14
+        assert float(overshoot) <= 6.0 and float(settling) <= 0.14, report
     # The simulator's ground truth saw the joints move in those steps.
     with truth.open("rb") as stream:
         reader = make_reader(stream)
