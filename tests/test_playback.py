@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from armreg_embedded import protocol
 from armreg_embedded.design import DesignSpec, design_pid
 from armreg_embedded.identify import paper_plan
 from armreg_embedded.playback import Playback, PlaybackError
@@ -81,7 +82,10 @@ def test_a_route_outside_the_limits_is_refused_before_any_motion(
                          np.zeros(200)])
     session.route = _route("too-far", t, q)
     before = [j.angle_deg for j in connection.simulator.rack.joints]
-    sent = len(connection.simulator.network._waiting)
+    setpoint_ids = {protocol.frame_id("SETPOINT", n) for n in (1, 2, 3)}
+    sent: list[int] = []
+    session.drives.frame_hooks.append(
+        lambda msg, tx: sent.append(msg.arbitration_id) if tx else None)
     with pytest.raises(PlaybackError, match=r"joint 2 reaches 230.00 deg, outside its limits"):
         session.playback()
     assert session.state is SupervisorState.IDLE
@@ -89,7 +93,8 @@ def test_a_route_outside_the_limits_is_refused_before_any_motion(
     session.drives.run_for(0.5)
     after = [j.angle_deg for j in connection.simulator.rack.joints]
     assert after == pytest.approx(before, abs=1e-3)
-    assert sent == 0
+    assert not setpoint_ids & set(sent)  # not one set-point went out
+    assert sent  # (the hook did see the host's other frames)
 
 
 def test_a_blocked_joint_stops_all_three_and_faults(
