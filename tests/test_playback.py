@@ -179,8 +179,9 @@ def test_other_arms_play_a_taught_weld_seam_within_a_tenth_of_a_degree(
     with open_embedded(plant_file, WELD_SEAM) as connection, \
             Session(connection, DataPaths.under(tmp_path)) as session:
         session.start()
-        plans = [replace(p, p_gain=g) for p, g in zip(paper_plan((1, 2, 3)),
-                                                        PLANT_P_GAINS[name], strict=True)]
+        # Three amplitudes are enough here: test_session checks the full plan on these arms.
+        plans = [replace(p, p_gain=g, steps_deg=(10.0, 30.0, 50.0))
+                 for p, g in zip(paper_plan((1, 2, 3)), PLANT_P_GAINS[name], strict=True)]
         session.identify(plans)
         session.design(PLANT_SPECS[name])
         session.teach("seam")
