@@ -255,8 +255,10 @@ class DriveGroup:
     def setpoint_frame(self, node: NodeId, setpoint: SetPoint) -> can.Message:
         """Build a set-point frame, clamped to what the DBC can carry."""
         return self.build("SETPOINT", node, position=setpoint.position,
-                          velocity=max(min(setpoint.velocity, 327.0), -327.0),
-                          voltage=max(min(setpoint.voltage, 51.0), -51.0))
+                          velocity=protocol.within_range("SETPOINT", "velocity",
+                                                         setpoint.velocity),
+                          voltage=protocol.within_range("SETPOINT", "voltage",
+                                                        setpoint.voltage))
 
     def command(self, node: NodeId, command: DriveCommand,
                 mode: DriveMode = DriveMode.NONE) -> None:

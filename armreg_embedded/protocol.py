@@ -365,11 +365,22 @@ def cycle_time(kind: str, node_id: NodeId | None = None) -> Seconds | None:
     return ms / 1000.0 if ms else None
 
 
+def _kind_info(kind: str) -> _MessageInfo:
+    """Return a message kind's info: the broadcast, or node 1's (all nodes share layouts)."""
+    return _info(kind, drive_nodes()[0] if (kind, None) not in _catalogue()[0] else None)
+
+
 def value_table(kind: str, signal: str) -> dict[int, str]:
     """Return a signal's DBC value table (value -> name), the same for every node."""
-    message = _info(kind, drive_nodes()[0] if (kind, None) not in _catalogue()[0] else None)
-    choices: Mapping[Any, Any] = message.message.get_signal_by_name(signal).choices or {}
+    signal_def = _kind_info(kind).message.get_signal_by_name(signal)
+    choices: Mapping[Any, Any] = signal_def.choices or {}
     return {int(v): str(name) for v, name in choices.items()}
+
+
+def within_range(kind: str, signal: str, value: float) -> float:
+    """Return a value clamped to the range its DBC signal can carry."""
+    lo, hi = _kind_info(kind).ranges[signal]
+    return min(max(value, lo), hi)
 
 
 def drive_nodes() -> tuple[NodeId, ...]:

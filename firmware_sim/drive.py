@@ -369,7 +369,8 @@ class DriveFirmware:
             schedule.next_feedback = now + self.params["feedback_period"] - 1e-9
             frames.append(self._builder.build(
                 "FEEDBACK", self.node_id, now, position=self.position,
-                velocity=_clip(self.velocity, 655.0), voltage=self.output_volts,
+                velocity=protocol.within_range("FEEDBACK", "velocity", self.velocity),
+                voltage=self.output_volts,
                 saturated=int(self.saturated), at_limit=int(self._at_hard_limit())))
         if now >= schedule.next_status:
             schedule.next_status = now + self._status_period - 1e-9
