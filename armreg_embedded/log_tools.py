@@ -32,7 +32,12 @@ from armreg_embedded import protocol
 from armreg_embedded.fit import JointModel, StepResponse, predict_step
 from armreg_embedded.mcap_log import ACTIVE_SUFFIX
 from armreg_embedded.protocol import ParamError
-from armreg_embedded.report import PAPER_EQ8_MODELS, PAPER_TABLE2_RMS, table
+from armreg_embedded.report import (
+    PAPER_EQ8_MODELS,
+    playback_label,
+    table,
+    tracking_table,
+)
 from armreg_embedded.salvage import LogError
 from armreg_embedded.typechecking import NodeId
 
@@ -254,12 +259,6 @@ def session_gains(log: SessionLogFile) -> tuple[dict[NodeId, dict[str, Any]], st
     joints = _profile_joints(log)
     return ({int(n): j["gains"] for n, j in joints.items() if j.get("gains")},
             "from the profile, not designed in this session")
-
-
-def _playback_label(report: dict[str, Any]) -> str:
-    """Name a playback by its route, override and feed-forward."""
-    return (f"{report['route']} at {report['override']:.0%}, "
-            f"{'with' if report['feedforward'] else 'no'} feed-forward")
 
 
 def _drive_parameters(log: SessionLogFile, before: int) -> dict[NodeId, dict[str, float]]:
@@ -505,17 +504,6 @@ def _gains_table(gains: dict[NodeId, dict[str, Any]]) -> str:
                       "loop Hz", "overshoot %", "ts 2% s", "GM dB", "PM deg", "meets spec"], rows)
 
 
-def _tracking_table(reports: list[dict[str, Any]]) -> str:
-    rows: list[list[object]] = []
-    for report in reports:
-        for j in report["joints"]:
-            rows.append([_playback_label(report), j["node_id"], j["rms_deg"], j["max_err_deg"],
-                         j["rms_taught_deg"], j["max_taught_deg"],
-                         PAPER_TABLE2_RMS.get(j["node_id"])])
-    return _tabulate(["playback", "joint", "RMS deg", "max deg", "RMS vs taught deg",
-                      "max vs taught deg", "paper Table 2 RMS deg"], rows)
-
-
 def _block(text: str) -> str:
     return f"```\n{text}\n```"
 
@@ -569,11 +557,11 @@ def _playback_section(log: SessionLogFile, stages: list[Phase], out: Path) -> li
         phase = [p for p in stages if p.state == "PLAYBACK" and p.start < report.log_time][-1]
         for joint in report.data["joints"]:
             per_joint.setdefault(joint["node_id"], []).append(
-                (_playback_label(report.data), _tracking(log, joint["node_id"], phase), joint))
+                (playback_label(report.data), _tracking(log, joint["node_id"], phase), joint))
     md += ["Tracking errors as the playback computed them (`/playback/report`: position "
            "against the reference at each feedback sample, route stage only; *vs taught*: "
            "against the taught route at the same point of the path), beside the paper's "
-           "Table 2.", "", _block(_tracking_table([r.data for r in reports])), "",
+           "Table 2.", "", _block(tracking_table([r.data for r in reports])), "",
            "The figures show each whole PLAYBACK phase (approach, route, settling): the "
            "position and, below, the reference the drive was following at each feedback "
            "sample minus the position (`/playback/tracking`; an encoder count is 0.0035 deg "
@@ -809,7 +797,7 @@ def _difference(a: Any, b: Any) -> str:
 
 def _tracking_values(log: SessionLogFile) -> dict[str, dict[NodeId, dict[str, Any]]]:
     """Return the last playback report of each kind of playback, per joint."""
-    return {_playback_label(r): {j["node_id"]: j for j in r["joints"]}
+    return {playback_label(r): {j["node_id"]: j for j in r["joints"]}
             for r in log.records("/playback/report")}
 
 

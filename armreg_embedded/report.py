@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import TYPE_CHECKING
+from typing import Any
 
 from armreg_embedded.design import (
     PAPER_EQ9_GAINS,
@@ -14,9 +14,6 @@ from armreg_embedded.design import (
 )
 from armreg_embedded.fit import FitResult
 from armreg_embedded.typechecking import NodeId
-
-if TYPE_CHECKING:  # the session imports this module's tables' users; no cycle at run time
-    from armreg_embedded.session import PlaybackResult
 
 #: The paper's identified models, eq. 8: K [deg/s² per V], a [1/s].
 PAPER_EQ8_MODELS: dict[NodeId, tuple[float, float]] = {1: (189.0, 24.0), 2: (569.0, 36.0),
@@ -91,13 +88,23 @@ def verification_table(designs: Mapping[NodeId, PidDesign]) -> str:
                   "max linear step deg", "V per count", "meets spec"], rows)
 
 
-def tracking_table(results: Sequence[PlaybackResult]) -> str:
-    """Tabulate playback errors as the paper's Table 2, with the paper's RMS beside ours."""
+def playback_label(record: Mapping[str, Any]) -> str:
+    """Name a playback record by its route, override and feed-forward."""
+    return (f"{record['route']} at {record['override']:.0%}, "
+            f"{'with' if record['feedforward'] else 'no'} feed-forward")
+
+
+def tracking_table(records: Sequence[Mapping[str, Any]]) -> str:
+    """Tabulate playback records as the paper's Table 2, with the paper's RMS beside ours.
+
+    The records are ``PlaybackResult.record()`` or ``/playback/report`` messages: the CLI and
+    the log report print the same table.
+    """
     rows: list[list[object]] = []
-    for result in results:
-        label = "with feed-forward" if result.feedforward else "no feed-forward"
-        for j in result.joints:
-            rows.append([j.node_id, label, j.rms_deg, j.max_err_deg, j.rms_taught_deg,
-                         j.max_taught_deg, PAPER_TABLE2_RMS.get(j.node_id)])
-    return table(["joint", "playback", "RMS deg", "max deg", "RMS vs taught deg",
+    for record in records:
+        for j in record["joints"]:
+            rows.append([playback_label(record), j["node_id"], j["rms_deg"], j["max_err_deg"],
+                         j["rms_taught_deg"], j["max_taught_deg"],
+                         PAPER_TABLE2_RMS.get(j["node_id"])])
+    return table(["playback", "joint", "RMS deg", "max deg", "RMS vs taught deg",
                   "max vs taught deg", "paper Table 2 RMS deg"], rows)

@@ -69,8 +69,9 @@ def test_a_route_taught_in_one_process_plays_back_in_another(demo: Demo) -> None
     assert run.returncode == 0, run.stderr
     assert "IDENTIFY" not in run.stdout and "gains from the profile downloaded" in run.stdout
     assert "PLAYBACK -> IDLE" in run.stdout
-    rms = [float(line.split()[3]) for line in run.stdout.splitlines()
-           if line.strip().startswith(("1 ", "2 ", "3 ")) and "feed-forward" in line]
+    rows = [line.split("feed-forward")[1].split() for line in run.stdout.splitlines()
+            if "with feed-forward" in line]
+    rms = [float(row[1]) for row in rows]  # joint, RMS, max, … after the playback's name
     assert len(rms) == 3 and max(rms) <= 0.05
 
 

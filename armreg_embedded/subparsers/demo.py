@@ -51,7 +51,7 @@ def _do_demo(args: argparse.Namespace) -> int:
             design_and_report(session, spec, paper_gains=False, step_test=True)
             session.teach(DEMO_ROUTE)
             results = [session.playback(feedforward=ff) for ff in (True, False)]
-            print(tracking_table(results))
+            print(tracking_table([r.record() for r in results]))
         finally:
             log = session.close()
         sim_seconds = connection.clock.now()

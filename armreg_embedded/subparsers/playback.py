@@ -33,5 +33,5 @@ def _do_playback(args: argparse.Namespace) -> int:
         session.load_gains()
         result = session.playback(args.override / 100.0, not args.no_feedforward,
                                   args.tolerance)
-        print(tracking_table([result]))
+        print(tracking_table([result.record()]))
     return 0
