@@ -33,7 +33,7 @@ from armreg_embedded.fit import JointModel, StepResponse, predict_step
 from armreg_embedded.mcap_log import ACTIVE_SUFFIX
 from armreg_embedded.protocol import ParamError
 from armreg_embedded.report import (
-    PAPER_EQ8_MODELS,
+    models_table,
     playback_label,
     table,
     tracking_table,
@@ -475,22 +475,6 @@ def _plot_playback(node: NodeId, runs: list[tuple[str, _Tracking, dict[str, Any]
     return path
 
 
-def _models_table(models: dict[NodeId, dict[str, Any]],
-                  fits: dict[NodeId, dict[str, Any]]) -> str:
-    rows: list[list[object]] = []
-    for node, model in sorted(models.items()):
-        fit = fits.get(node, {})
-        formula = fit.get("formula") or {}
-        paper = PAPER_EQ8_MODELS.get(node)
-        rows.append([node, f"{model['K']:.1f} ± {model.get('K_std', 0.0):.2g}",
-                     f"{model['a']:.2f} ± {model.get('a_std', 0.0):.2g}",
-                     f"{model.get('coulomb', 0.0):.3f}", fit.get("worst_nrmse_pct"),
-                     formula.get("K"), formula.get("a"),
-                     None if paper is None else f"{paper[0]:g}/(s(s+{paper[1]:g}))"])
-    return _tabulate(["joint", "K deg/s²/V", "a 1/s", "coulomb V", "worst NRMSE %",
-                      "K (formula)", "a (formula)", "paper eq. 8"], rows)
-
-
 def _gains_table(gains: dict[NodeId, dict[str, Any]]) -> str:
     rows: list[list[object]] = []
     for node, g in sorted(gains.items()):
@@ -542,7 +526,8 @@ def _identification_section(log: SessionLogFile, stages: list[Phase], out: Path)
                    "no model, or the drive's parameter answers are not in the log."]
     else:
         md.append("No identification in this session.")
-    return [*md, "", f"Models ({source}):", "", _block(_models_table(models, fits))]
+    return [*md, "", f"Models ({source}):", "", _block(models_table(
+        {n: {**fits.get(n, {}), "model": model} for n, model in models.items()}))]
 
 
 def _playback_section(log: SessionLogFile, stages: list[Phase], out: Path) -> list[str]:

@@ -37,20 +37,28 @@ def table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
     return "\n".join(lines)
 
 
-def models_table(fits: Mapping[NodeId, FitResult]) -> str:
-    """Tabulate the identified models: least squares (± 1 sigma), formula, paper eq. 8."""
+def models_table(records: Mapping[NodeId, Mapping[str, Any]]) -> str:
+    """Tabulate identified models: least squares (± 1 sigma), formula estimate, paper eq. 8.
+
+    Parameters
+    ----------
+    records : mapping
+        Per joint a record as ``session.fit_record`` makes it (and ``/identify/fit`` logs
+        it): ``model`` (K, a, coulomb and their std), ``worst_nrmse_pct`` and ``formula``;
+        the last two may be missing (a model from a profile).
+    """
     rows: list[list[object]] = []
-    for node, fit in sorted(fits.items()):
-        model = fit.require()
-        formula = fit.formula
+    for node, record in sorted(records.items()):
+        model = record["model"]
+        formula = record.get("formula") or {}
         paper = PAPER_EQ8_MODELS.get(node)
         rows.append([
-            node, f"{model.K:.1f} ± {model.K_std:.2g}", f"{model.a:.2f} ± {model.a_std:.2g}",
-            f"{model.coulomb:.3f}", f"{fit.worst_nrmse_pct:.2f}",
-            None if formula is None or not formula.available else f"{formula.K:.0f}",
-            None if formula is None or not formula.available else f"{formula.a:.1f}",
+            node, f"{model['K']:.1f} ± {model.get('K_std', 0.0):.2g}",
+            f"{model['a']:.2f} ± {model.get('a_std', 0.0):.2g}",
+            f"{model.get('coulomb', 0.0):.3f}", record.get("worst_nrmse_pct"),
+            formula.get("K"), formula.get("a"),
             None if paper is None else f"{paper[0]:g}/(s(s+{paper[1]:g}))"])
-    return table(["joint", "K (LSQ)", "a (LSQ)", "coulomb V", "worst NRMSE %",
+    return table(["joint", "K deg/s²/V", "a 1/s", "coulomb V", "worst NRMSE %",
                   "K (formula)", "a (formula)", "paper eq. 8"], rows)
 
 

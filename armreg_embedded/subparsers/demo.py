@@ -11,7 +11,7 @@ from typing import Any
 from armreg_embedded.design import DesignSpec
 from armreg_embedded.identify import paper_plan
 from armreg_embedded.report import formula_notes, models_table, tracking_table
-from armreg_embedded.session import DataPaths, Session
+from armreg_embedded.session import DataPaths, Session, fit_record
 from armreg_embedded.simulator import open_embedded
 from armreg_embedded.subparsers.design import design_and_report
 
@@ -44,7 +44,7 @@ def _do_demo(args: argparse.Namespace) -> int:
         try:
             session.start()
             fits = session.identify(paper_plan(session.drives.nodes))
-            print(models_table(fits))
+            print(models_table({n: fit_record(f) for n, f in fits.items()}))
             print("paper's formula method on the representative steps:")
             print(formula_notes(fits))
             spec = DesignSpec()

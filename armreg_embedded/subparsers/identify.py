@@ -7,6 +7,7 @@ from dataclasses import replace
 
 from armreg_embedded.identify import JointPlan, paper_plan
 from armreg_embedded.report import formula_notes, models_table
+from armreg_embedded.session import fit_record
 from armreg_embedded.subparsers.common import add_bus_arguments, open_session
 
 
@@ -62,7 +63,7 @@ def _do_identify(args: argparse.Namespace) -> int:
         fits = {}
         for group in groups:
             fits.update(session.identify(group))
-        print(models_table(fits))
+        print(models_table({n: fit_record(f) for n, f in fits.items()}))
         print("paper's formula method on the representative steps:")
         print(formula_notes(fits))
     return 0
