@@ -58,7 +58,16 @@ from armreg_embedded.profile import GAIN_KEYS, Profile
 from armreg_embedded.protocol import DriveCommand, DriveMode, FaultCode, PowerState
 from armreg_embedded.route import Route, RouteStore, check_name
 from armreg_embedded.salvage import salvage_leftovers
-from armreg_embedded.session_log import SessionLog
+from armreg_embedded.session_log import (
+    DESIGN,
+    IDENTIFICATION_FIT,
+    IDENTIFICATION_STEP,
+    PLAYBACK_REPORT,
+    ROUTE,
+    STEP_TEST,
+    TRACKING_SAMPLE,
+    SessionLog,
+)
 from armreg_embedded.supervisor import StateChange, Supervisor, SupervisorState
 from armreg_embedded.teach import STILL_BAND, STILL_TIME, Jogger, RouteRecorder
 from armreg_embedded.typechecking import NodeId
@@ -386,10 +395,8 @@ class Session:
         self.drives.bring_to(nodes, PowerState.READY)
         results = run.fit()
         for node, result in results.items():
-            self.log.record("/identify/fit", "armreg.IdentificationFit",
-                            "Least-squares model of one joint over all its steps, per-step "
-                            "estimates and the paper's formula estimate.",
-                            self.clock.now(), {"node_id": node, **fit_record(result)})
+            self.log.record("/identify/fit", IDENTIFICATION_FIT, self.clock.now(),
+                            {"node_id": node, **fit_record(result)})
         refused = {n: r.refusal for n, r in results.items() if r.refusal is not None}
         if refused:
             reason = "; ".join(f"joint {n}: {why}" for n, why in refused.items())
@@ -415,8 +422,7 @@ class Session:
 
     def _log_step(self, step: RecordedStep, now: float) -> None:
         r = step.response
-        self.log.record("/identify/step", "armreg.IdentificationStep",
-                        "One P-controlled step response of a joint, as recorded.", now, {
+        self.log.record("/identify/step", IDENTIFICATION_STEP, now, {
                             "node_id": step.node_id, "index": step.index,
                             "start_setpoint_deg": step.start_setpoint,
                             "setpoint_deg": step.setpoint, "start_angle_deg": step.start_angle,
@@ -461,10 +467,7 @@ class Session:
                       "spec": vars_of(spec), "verification": verification_record(design),
                       "provenance": {"session": self.log.session_id, "date": _today()}}
             profile = profile.with_gains(node, record)
-            self.log.record("/design", "armreg.Design",
-                            "Gains of one joint, their spec and their verification on the "
-                            "discrete loop the drive runs.", self.clock.now(),
-                            {"node_id": node, **record})
+            self.log.record("/design", DESIGN, self.clock.now(), {"node_id": node, **record})
         profile.save(self.paths.profile)
         self.profile = profile
         self.log.profile(profile.to_json())
@@ -521,9 +524,7 @@ class Session:
         self.drives.bring_to([node], PowerState.READY)
         out = [f for f in samples if t0 <= f.sampled <= t0 + duration_s]
         check = StepCheck.measure(node, amplitude_deg, start, t0, out)
-        self.log.record("/design/step_test", "armreg.StepTest",
-                        "A step of one joint on the arm under its downloaded gains.",
-                        self.clock.now(), {k: v for k, v in vars(check).items()})
+        self.log.record("/design/step_test", STEP_TEST, self.clock.now(), vars(check))
         self.supervisor.finish(f"step test of joint {node}: overshoot "
                                f"{check.overshoot_pct:.2f} %, ts {check.settling_time_s:.3f} s")
         return check
@@ -573,8 +574,7 @@ class Session:
             "bus": self.connection.description})
         self.routes.save(route)
         self.route = route
-        self.log.record("/teach/route", "armreg.Route", "A taught route: joint angles at the "
-                        "feedback period.", self.clock.now(),
+        self.log.record("/teach/route", ROUTE, self.clock.now(),
                         {"name": name, **route.info, "t": route.t.tolist(),
                          "q": route.q.tolist()})
         self.supervisor.finish(f"route {name!r} taught: {len(route.t)} samples, "
@@ -667,8 +667,7 @@ class Session:
         self._restore_weights()
         result = PlaybackResult(route.name, override, feedforward, trajectory.scale,
                                 run.report(), run)
-        self.log.record("/playback/report", "armreg.PlaybackReport",
-                        "Tracking errors of one playback, per joint.", self.clock.now(),
+        self.log.record("/playback/report", PLAYBACK_REPORT, self.clock.now(),
                         result.record())
         self.supervisor.finish(f"playback of {name!r} done")
         return result
@@ -678,10 +677,7 @@ class Session:
         def track(node: NodeId, feedback: Feedback) -> None:
             sample = run.observe(node, feedback)
             if sample is not None:
-                self.log.record("/playback/tracking", "armreg.TrackingSample",
-                                "One feedback sample of a joint during playback, against the "
-                                "reference the drive followed at that instant and the taught "
-                                "route at the same point of the path.", feedback.sampled,
+                self.log.record("/playback/tracking", TRACKING_SAMPLE, feedback.sampled,
                                 {"node_id": node, **vars(sample)})
 
         self._tracking_hook = track

@@ -41,7 +41,6 @@ JOINT_STATE = _object("armreg.JointState", "A joint as the host sees it, per fee
     "saturated": {"type": "boolean"}, "power_state": {"type": ["string", "null"]},
     "mode": {"type": ["string", "null"]},
 })
-FREE_FORM = {"type": "object"}
 LOG_LINE = {
     "title": "foxglove.Log", "type": "object",
     "properties": {
@@ -55,9 +54,53 @@ LOG_LINE = {
 LEVELS = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
 
 
-def record_schema(title: str, description: str) -> dict[str, Any]:
-    """Return the schema of a structured record channel (identification, fits, designs)."""
-    return {"title": title, "description": description, "type": "object"}
+_NUMBERS = {"type": "array", "items": _NUMBER}
+_OBJECT = {"type": "object"}
+_OPTIONAL_NUMBER = {"type": ["number", "null"]}
+_GAINS = {k: _NUMBER for k in ("loop_rate", "kp", "ki", "kd", "setpoint_weight_p",
+                                "setpoint_weight_d", "derivative_filter", "stop_gain")}
+
+IDENTIFICATION_STEP = _object(
+    "armreg.IdentificationStep", "One P-controlled step response of a joint, as recorded.", {
+        "node_id": _INTEGER, "index": _INTEGER, "start_setpoint_deg": _NUMBER,
+        "setpoint_deg": _NUMBER, "start_angle_deg": _NUMBER, "step_deg": _NUMBER,
+        "p_gain": _NUMBER, "t": _NUMBERS, "y": _NUMBERS})
+IDENTIFICATION_FIT = _object(
+    "armreg.IdentificationFit", "Least-squares model of one joint over all its steps, "
+    "per-step estimates and the paper's formula estimate.", {
+        "node_id": _INTEGER, "model": {"type": ["object", "null"]},
+        "refusal": {"type": ["string", "null"]}, "worst_nrmse_pct": _OPTIONAL_NUMBER,
+        "per_step": {"type": "array", "items": _OBJECT},
+        "formula": {"type": ["object", "null"]}})
+DESIGN = _object(
+    "armreg.Design", "Gains of one joint, their spec and their verification on the discrete "
+    "loop the drive runs.", {
+        "node_id": _INTEGER, **_GAINS, "source": _STRING, "spec": _OBJECT,
+        "verification": _OBJECT, "provenance": _OBJECT})
+STEP_TEST = _object(
+    "armreg.StepTest", "A step of one joint on the arm under its downloaded gains.", {
+        "node_id": _INTEGER, "amplitude_deg": _NUMBER, "overshoot_pct": _NUMBER,
+        "settling_time_s": _NUMBER, "peak_volts": _NUMBER, "saturated_s": _NUMBER,
+        "t": _NUMBERS, "y": _NUMBERS, "u": _NUMBERS})
+ROUTE = _object(
+    "armreg.Route", "A taught route: joint angles at the feedback period.", {
+        "name": _STRING, "taught_by": _STRING, "session": _STRING, "date": _STRING,
+        "bus": _STRING, "t": _NUMBERS, "q": {"type": "array", "items": _NUMBERS}})
+TRACKING_SAMPLE = _object(
+    "armreg.TrackingSample", "One feedback sample of a joint during playback, against the "
+    "reference the drive followed at that instant and the taught route at the same point of "
+    "the path.", {
+        "node_id": _INTEGER, "t": _NUMBER, "stage": {"enum": ["approach", "route", "settle"]},
+        "position_deg": _NUMBER, "reference_deg": _NUMBER, "taught_deg": _OPTIONAL_NUMBER})
+PLAYBACK_REPORT = _object(
+    "armreg.PlaybackReport", "Tracking errors of one playback, per joint.", {
+        "route": _STRING, "override": _NUMBER, "feedforward": {"type": "boolean"},
+        "time_scale": _NUMBER,
+        "joints": {"type": "array", "items": _object(
+            "armreg.JointTracking", "RMS and maximum errors of one joint, deg.", {
+                "node_id": _INTEGER, "rms_deg": _NUMBER, "max_err_deg": _NUMBER,
+                "rms_taught_deg": _NUMBER, "max_taught_deg": _NUMBER,
+                "samples": _INTEGER})}})
 
 
 class SessionLog:
@@ -108,10 +151,10 @@ class SessionLog:
         """Log one joint state (an ``armreg.JointState``)."""
         self.mcap.write(f"/joint/{message['node_id']}/state", JOINT_STATE, now, message)
 
-    def record(self, topic: str, title: str, description: str, now: float,
+    def record(self, topic: str, schema: dict[str, Any], now: float,
                message: dict[str, Any]) -> None:
         """Log a structured record (identification step, fit, design, route …)."""
-        self.mcap.write(topic, record_schema(title, description), now, message)
+        self.mcap.write(topic, schema, now, message)
 
     def line(self, now: float, level: str, text: str, name: str = "armreg") -> None:
         """Log a line as ``foxglove.Log`` (levels debug, info, warning, error, fatal)."""
