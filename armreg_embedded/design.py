@@ -1,6 +1,6 @@
 """Design each joint's PID by pole placement, weight its set-point, verify it as the drive runs it.
 
-The drive runs, every tick k of period T, the law of ``armreg_embedded.drive_law`` (which
+The drive runs, every tick k of period T, the law of ``dbc.drive_law`` (which
 ``simulate_step`` runs tick by tick)::
 
     D[k]   = alpha D[k-1] + kd/(Tf+T) (ed[k] - ed[k-1]),  ed = gamma r - y,  alpha = Tf/(Tf+T)
@@ -40,14 +40,14 @@ from numpy.typing import NDArray
 from scipy.optimize import brentq
 from scipy.signal import lfilter
 
-from armreg_embedded.drive_law import (
+from armreg_embedded.fit import JointModel
+from dbc.drive_law import (
     LoopGains,
     PositionLoop,
     counts_per_rev_of,
     measured_angle,
 )
-from armreg_embedded.fit import JointModel
-from armreg_embedded.joint_equation import JointEquation
+from dbc.joint_equation import JointEquation
 
 Array = NDArray[np.floating[Any]]
 

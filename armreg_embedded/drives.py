@@ -16,9 +16,9 @@ from dataclasses import dataclass, field
 
 import can
 
-from armreg_embedded import protocol
 from armreg_embedded.connection import Connection
-from armreg_embedded.protocol import (
+from dbc import protocol
+from dbc.protocol import (
     DriveCommand,
     DriveMode,
     FaultCode,
@@ -30,7 +30,7 @@ from armreg_embedded.protocol import (
     PowerState,
     Rejection,
 )
-from armreg_embedded.typechecking import NodeId
+from dbc.typechecking import NodeId
 
 #: A drive whose status has not been seen for this many status periods is missing.
 MISSED_HEARTBEATS = 3

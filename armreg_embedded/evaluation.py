@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 from armreg_embedded.report import PAPER_TABLE2_RMS, table
 from armreg_embedded.route import Route
 from armreg_embedded.session import PlaybackResult
-from armreg_embedded.typechecking import NodeId
+from dbc.typechecking import NodeId
 
 FloatArray = NDArray[np.float64]
 

@@ -12,8 +12,8 @@ from numpy.typing import NDArray
 from scipy.integrate import cumulative_trapezoid
 from scipy.optimize import brentq, least_squares
 
-from armreg_embedded.drive_law import p_output, proportional
-from armreg_embedded.joint_equation import JointEquation, friction_direction, zoh_coefficients
+from dbc.drive_law import p_output, proportional
+from dbc.joint_equation import JointEquation, friction_direction, zoh_coefficients
 
 FloatArray = NDArray[np.float64]
 

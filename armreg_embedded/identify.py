@@ -17,7 +17,7 @@ import numpy as np
 
 from armreg_embedded.drives import Feedback, SetPoint, first_tick_after
 from armreg_embedded.fit import FitResult, StepResponse, fit_joint
-from armreg_embedded.typechecking import NodeId
+from dbc.typechecking import NodeId
 
 #: Paper's identification gains, V/deg, and representative steps, deg, per joint.
 PAPER_P_GAINS: dict[NodeId, float] = {1: 0.06, 2: 0.095, 3: 0.165}

@@ -28,10 +28,7 @@ from mcap.exceptions import InvalidMagic, McapError
 from mcap.reader import McapReader, make_reader
 from mcap.records import Attachment, Metadata
 
-from armreg_embedded import protocol
 from armreg_embedded.fit import JointModel, StepResponse, predict_step
-from armreg_embedded.mcap_log import ACTIVE_SUFFIX
-from armreg_embedded.protocol import ParamError
 from armreg_embedded.report import (
     models_table,
     playback_label,
@@ -39,7 +36,10 @@ from armreg_embedded.report import (
     tracking_table,
 )
 from armreg_embedded.salvage import LogError
-from armreg_embedded.typechecking import NodeId
+from dbc import protocol
+from dbc.mcap_log import ACTIVE_SUFFIX
+from dbc.protocol import ParamError
+from dbc.typechecking import NodeId
 
 #: Payloads and other short lists up to this many items become one CSV column per item.
 SHORT_LIST = 8

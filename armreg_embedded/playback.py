@@ -21,7 +21,7 @@ from scipy.signal import savgol_filter
 
 from armreg_embedded.drives import FRAME_TIME, Feedback, SetPoint
 from armreg_embedded.route import Route
-from armreg_embedded.typechecking import NodeId
+from dbc.typechecking import NodeId
 
 FloatArray = NDArray[np.float64]
 

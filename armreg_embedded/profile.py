@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from armreg_embedded.typechecking import NodeId
+from dbc.typechecking import NodeId
 
 PROFILE_FORMAT = "armreg-profile"
 PROFILE_VERSION = 1

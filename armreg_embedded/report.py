@@ -15,7 +15,7 @@ from armreg_embedded.design import (
     verify_pid,
 )
 from armreg_embedded.fit import FitResult
-from armreg_embedded.typechecking import NodeId
+from dbc.typechecking import NodeId
 
 #: The paper's identified models, eq. 8: K [deg/s² per V], a [1/s].
 PAPER_EQ8_MODELS: dict[NodeId, tuple[float, float]] = {1: (189.0, 24.0), 2: (569.0, 36.0),

@@ -23,7 +23,7 @@ from mcap.records import Attachment, Channel, DataEnd, Header, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
-from armreg_embedded.mcap_log import ACTIVE_SUFFIX, FLUSH_INTERVAL
+from dbc.mcap_log import ACTIVE_SUFFIX, FLUSH_INTERVAL
 
 _MAGIC = b"\x89MCAP0\r\n"
 #: Every MCAP record starts with its opcode (1 byte) and the length of its body (8 bytes).

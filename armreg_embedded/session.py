@@ -56,7 +56,6 @@ from armreg_embedded.playback import (
     prepare,
 )
 from armreg_embedded.profile import GAIN_KEYS, Profile
-from armreg_embedded.protocol import DriveCommand, DriveMode, FaultCode, PowerState
 from armreg_embedded.route import Route, RouteStore, check_name
 from armreg_embedded.salvage import salvage_leftovers
 from armreg_embedded.session_log import (
@@ -71,7 +70,8 @@ from armreg_embedded.session_log import (
 )
 from armreg_embedded.supervisor import StateChange, Supervisor, SupervisorState
 from armreg_embedded.teach import STILL_BAND, STILL_TIME, Jogger, RouteRecorder
-from armreg_embedded.typechecking import NodeId
+from dbc.protocol import DriveCommand, DriveMode, FaultCode, PowerState
+from dbc.typechecking import NodeId
 
 #: Longest a whole phase may run, s of session time.
 PHASE_TIMEOUT = 3600.0

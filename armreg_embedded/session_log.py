@@ -14,8 +14,9 @@ from typing import Any
 
 import can
 
-from armreg_embedded import __version__, protocol
-from armreg_embedded.mcap_log import McapLog
+from armreg_embedded import __version__
+from dbc import protocol
+from dbc.mcap_log import McapLog
 
 _NUMBER = {"type": "number"}
 _INTEGER = {"type": "integer"}

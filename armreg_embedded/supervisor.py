@@ -19,8 +19,8 @@ from typing import Protocol, TypedDict
 
 from transitions import EventData, Machine, MachineError
 
-from armreg_embedded import protocol
-from armreg_embedded.typechecking import Seconds
+from dbc import protocol
+from dbc.typechecking import Seconds
 
 
 class SupervisorState(IntEnum):

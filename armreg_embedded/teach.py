@@ -16,7 +16,7 @@ import numpy as np
 
 from armreg_embedded.drives import Feedback, SetPoint
 from armreg_embedded.route import Route
-from armreg_embedded.typechecking import NodeId
+from dbc.typechecking import NodeId
 
 #: Reduced teach speed for jogging, deg/s, and its acceleration, deg/s².
 JOG_SPEED = 20.0

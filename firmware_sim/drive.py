@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 
 import can
 
-from armreg_embedded import protocol
-from armreg_embedded.drive_law import LoopGains, PositionLoop, counts_to_deg, saturate
-from armreg_embedded.protocol import (
+from dbc import protocol
+from dbc.drive_law import LoopGains, PositionLoop, counts_to_deg, saturate
+from dbc.protocol import (
     DriveCommand,
     DriveMode,
     FaultCode,
@@ -285,7 +285,7 @@ class DriveFirmware:
         return min(max(reference, self.params["position_min"]), self.params["position_max"])
 
     def _position_loop(self, reference: float, feedforward: float) -> float:
-        """Run the position law (``armreg_embedded.drive_law``) on the measured angle."""
+        """Run the position law (``dbc.drive_law``) on the measured angle."""
         output = self._loop.output(self._gains, reference, self.position, feedforward)
         self.saturated = self._loop.saturated
         return output

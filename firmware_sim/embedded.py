@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import can
 
-from armreg_embedded import protocol
+from dbc import protocol
 from firmware_sim.hand import HandRoute
 from firmware_sim.plant import PlantConfig
 from firmware_sim.rack import DriveRack, TruthRecorder

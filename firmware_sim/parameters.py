@@ -5,8 +5,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from armreg_embedded import protocol
-from armreg_embedded.protocol import ParamError, PowerState
+from dbc import protocol
+from dbc.protocol import ParamError, PowerState
 from firmware_sim.plant import DriveJoint
 
 #: States in which the safety limits and loop timing may not change: the joint may be moving.

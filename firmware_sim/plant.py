@@ -7,8 +7,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
-from armreg_embedded import drive_law
-from armreg_embedded.joint_equation import JointEquation
+from dbc import drive_law
+from dbc.joint_equation import JointEquation
 
 ARMS = Path(__file__).resolve().parent / "arms"
 """The packaged plant files and arm models."""
@@ -494,8 +494,8 @@ class JointPhysics:
     magnitude ``coulomb`` opposing motion; at rest the joint sticks while
     ``|u_sat + u_ext| <= coulomb`` (static = Coulomb friction). The hard stops are
     inelastic: the joint stops dead at ``min_deg``/``max_deg`` and stays while pushed
-    outward. The equation is solved by ``armreg_embedded.joint_equation``, the copy the
-    host's design and fit use too; the encoder reads as ``armreg_embedded.drive_law``
+    outward. The equation is solved by ``dbc.joint_equation``, the copy the
+    host's design and fit use too; the encoder reads as ``dbc.drive_law``
     says.
 
     Parameters

@@ -16,7 +16,7 @@ import can
 import numpy as np
 import numpy.typing as npt
 
-from armreg_embedded.protocol import DriveMode, PowerState
+from dbc.protocol import DriveMode, PowerState
 from firmware_sim.arm import Arm, ArmJoint, build_arm
 from firmware_sim.drive import DriveFirmware
 from firmware_sim.hand import Hand, HandRoute

@@ -10,8 +10,8 @@ from typing import Any
 
 import can
 
-from armreg_embedded import protocol
-from armreg_embedded.mcap_log import McapLog
+from dbc import protocol
+from dbc.mcap_log import McapLog
 from firmware_sim.drive import FIRMWARE_VERSION
 from firmware_sim.rack import DriveRack
 

@@ -16,7 +16,7 @@ from typing import Any
 
 import can
 
-from armreg_embedded.protocol import frame_bits
+from dbc.protocol import frame_bits
 
 
 @dataclass

@@ -8,8 +8,8 @@ from dataclasses import dataclass, field
 import can
 import pytest
 
-from armreg_embedded import protocol
-from armreg_embedded.protocol import DriveCommand, DriveMode, Frame, FrameBuilder, FrameChecker
+from dbc import protocol
+from dbc.protocol import DriveCommand, DriveMode, Frame, FrameBuilder, FrameChecker
 from firmware_sim.arm import REPRESENTATIVE_POSE_DEG, MujocoArm
 from firmware_sim.embedded import EmbeddedSimulator
 from firmware_sim.hand import HandRoute

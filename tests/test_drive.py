@@ -9,7 +9,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from armreg_embedded.protocol import (
+from dbc.protocol import (
     DriveCommand,
     DriveMode,
     FaultCode,
@@ -189,7 +189,7 @@ def test_bad_frames_are_rejected_counted_and_change_nothing(
     short.dlc = 6
     nan = host.builder.build("PARAM_REQUEST", 1, param_id=1, operation=2, value=0.0)
     nan.data[2:6] = bytes.fromhex("0000c07f")  # float32 NaN, sealed with a valid CRC below
-    from armreg_embedded import protocol
+    from dbc import protocol
     nan.data[7] = protocol._crc(nan.arbitration_id, nan.data, 7)
     kp_before = drive.params["kp"]
     rejected_before = drive.rejected_frames
@@ -234,7 +234,7 @@ def test_parameter_writes_are_refused_with_their_error(make_host: Callable[..., 
 
 
 def test_version_on_request(make_host: Callable[..., BareHost]) -> None:
-    from armreg_embedded import protocol
+    from dbc import protocol
     host = make_host()
     host.frames.clear()
     host.command(2, DriveCommand.REPORT_VERSION)

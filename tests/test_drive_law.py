@@ -9,9 +9,10 @@ import math
 import numpy as np
 import pytest
 
-from armreg_embedded import protocol
 from armreg_embedded.design import DesignSpec, PidGains, design_pid, simulate_step
-from armreg_embedded.drive_law import (
+from armreg_embedded.fit import JointModel, StepResponse, _predict
+from dbc import protocol
+from dbc.drive_law import (
     PARAMETER_NAMES,
     LoopGains,
     PositionLoop,
@@ -21,9 +22,8 @@ from armreg_embedded.drive_law import (
     measured_angle,
     p_output,
 )
-from armreg_embedded.fit import JointModel, StepResponse, _predict
-from armreg_embedded.joint_equation import JointEquation, zoh_coefficients
-from armreg_embedded.protocol import DriveCommand, DriveMode, FrameBuilder, PowerState
+from dbc.joint_equation import JointEquation, zoh_coefficients
+from dbc.protocol import DriveCommand, DriveMode, FrameBuilder, PowerState
 from firmware_sim.drive import DriveFirmware
 from firmware_sim.plant import JointConfig, JointPhysics
 

@@ -24,7 +24,7 @@ from mcap.reader import make_reader
 from mcap.records import Chunk, Message
 from mcap.stream_reader import breakup_chunk
 
-from armreg_embedded import __version__, cli, protocol
+from armreg_embedded import __version__, cli
 from armreg_embedded.identify import paper_plan
 from armreg_embedded.log_tools import (
     SessionLogFile,
@@ -39,6 +39,7 @@ from armreg_embedded.route import RouteStore
 from armreg_embedded.salvage import LogError, salvage, salvage_leftovers
 from armreg_embedded.session import DataPaths, PlaybackResult, Session
 from armreg_embedded.simulator import open_embedded
+from dbc import protocol
 from firmware_sim.plant import load_plant
 from firmware_sim.rack import DriveRack
 from firmware_sim.realtime import run_realtime

@@ -9,16 +9,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from armreg_embedded import protocol
 from armreg_embedded.design import DesignSpec, design_pid
 from armreg_embedded.identify import paper_plan
 from armreg_embedded.playback import Playback, PlaybackError
 from armreg_embedded.profile import Profile
-from armreg_embedded.protocol import PowerState
 from armreg_embedded.route import Route, RouteError, RouteStore
 from armreg_embedded.session import DataPaths, JogMove, Session, drive_parameters
 from armreg_embedded.simulator import EmbeddedConnection, open_embedded
 from armreg_embedded.supervisor import SupervisorState
+from dbc import protocol
+from dbc.protocol import PowerState
 from firmware_sim.plant import load_plant
 from tests.conftest import true_models
 from tests.test_session import PLANT_P_GAINS, PLANT_SPECS, PLANTS

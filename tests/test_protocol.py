@@ -9,8 +9,8 @@ import struct
 import can
 import pytest
 
-from armreg_embedded import protocol
-from armreg_embedded.protocol import (
+from dbc import protocol
+from dbc.protocol import (
     Frame,
     FrameBuilder,
     FrameChecker,

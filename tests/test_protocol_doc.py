@@ -15,7 +15,7 @@ import cantools
 import pytest
 from cantools.database.can import Database
 
-from armreg_embedded import protocol
+from dbc import protocol
 
 ROOT = Path(__file__).resolve().parents[1]
 TOOL = ROOT / "tools" / "protocol_doc.py"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import shutil
 import subprocess
 import sys
@@ -26,7 +27,24 @@ def test_every_package_ships() -> None:
     config = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
     listed = set(config["packages"])
     on_disk = {".".join(p.parent.relative_to(ROOT).parts)
-               for top in ("armreg_embedded", "firmware_sim")
+               for top in ("armreg_embedded", "dbc", "firmware_sim")
                for p in (ROOT / top).rglob("__init__.py")}
     assert on_disk <= listed, f"add {sorted(on_disk - listed)} to [tool.setuptools] packages"
-    assert (ROOT / "dbc" / "armreg.dbc").is_file() and "armreg_embedded.dbc" in listed
+    assert (ROOT / "dbc" / "armreg.dbc").is_file() and "dbc" in listed
+
+
+def imported_packages(folder: Path) -> set[str]:
+    """Return the top-level packages the modules of a folder import."""
+    names: set[str] = set()
+    for path in folder.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Import):
+                names.update(alias.name.split(".")[0] for alias in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names.add(node.module.split(".")[0])
+    return names
+
+
+@pytest.mark.parametrize("folder", ["dbc", "firmware_sim"])
+def test_shared_and_firmware_packages_do_not_import_the_host(folder: str) -> None:
+    assert "armreg_embedded" not in imported_packages(ROOT / folder)

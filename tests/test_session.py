@@ -266,7 +266,7 @@ def test_estop_stops_everything_and_reset_returns_to_idle(tmp_path: Path) -> Non
 
 
 def test_an_estop_from_another_node_mid_phase_goes_to_estop(tmp_path: Path) -> None:
-    from armreg_embedded.protocol import FrameBuilder
+    from dbc.protocol import FrameBuilder
     with open_embedded() as connection, Session(connection, DataPaths.under(tmp_path)) as s:
         assert isinstance(connection, EmbeddedConnection)
         s.start()

@@ -11,13 +11,14 @@ from types import ModuleType
 
 import pytest
 
-from armreg_embedded import protocol, supervisor
+from armreg_embedded import supervisor
 from armreg_embedded.supervisor import (
     StateChange,
     Supervisor,
     SupervisorState,
     TransitionRefused,
 )
+from dbc import protocol
 
 S = SupervisorState
 ROOT = Path(__file__).resolve().parents[1]

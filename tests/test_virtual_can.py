@@ -5,7 +5,7 @@ from __future__ import annotations
 import can
 import pytest
 
-from armreg_embedded.protocol import frame_bits
+from dbc.protocol import frame_bits
 from firmware_sim.virtual_can import VirtualCanNetwork
 
 

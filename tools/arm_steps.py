@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 
 import firmware_sim.arm
-from armreg_embedded import protocol
 from armreg_embedded.design import DesignSpec, design_pid
-from armreg_embedded.protocol import DriveCommand, DriveMode, FrameBuilder
 from armreg_embedded.report import PAPER_EQ8_MODELS
+from dbc import protocol
+from dbc.protocol import DriveCommand, DriveMode, FrameBuilder
 from firmware_sim.embedded import EmbeddedSimulator
 from firmware_sim.plant import load_plant
 

@@ -17,8 +17,8 @@ import math
 import time
 from pathlib import Path
 
-from armreg_embedded import protocol
-from armreg_embedded.protocol import DriveCommand, DriveMode, Frame, FrameBuilder, FrameChecker
+from dbc import protocol
+from dbc.protocol import DriveCommand, DriveMode, Frame, FrameBuilder, FrameChecker
 from firmware_sim.embedded import EmbeddedSimulator
 from firmware_sim.plant import load_plant
 

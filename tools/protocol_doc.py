@@ -14,8 +14,8 @@ from typing import Any
 from cantools.database.can import Message, Signal
 from crccheck.crc import Crc8SaeJ1850
 
-from armreg_embedded import protocol
 from armreg_embedded.docgen import add_doc_arguments, shown, write_or_check
+from dbc import protocol
 
 REPO = Path(__file__).resolve().parents[1]
 DBC_PATH = REPO / "dbc" / "armreg.dbc"
@@ -27,7 +27,7 @@ BUDGET_PCT = 50.0
 #: Signal names the codec treats as the alive counter and the CRC byte.
 COUNTER, CRC = "counter", "crc"
 
-#: The naming rule of armreg_embedded.protocol; each match is checked against the codec.
+#: The naming rule of dbc.protocol; each match is checked against the codec.
 _DRIVE_MESSAGE = re.compile(r"^DRIVE(\d+)_(\w+)$")
 
 

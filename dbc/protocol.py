@@ -26,7 +26,7 @@ import can
 from cantools.database.can import Database, Message, Signal
 from crccheck.crc import Crc8SaeJ1850
 
-from armreg_embedded.typechecking import NodeId, Seconds
+from dbc.typechecking import NodeId, Seconds
 
 _DRIVE_MESSAGE = re.compile(r"^DRIVE(\d+)_(\w+)$")
 
@@ -254,7 +254,7 @@ def frame_bits(dlc: int, extended: bool = False) -> int:
 
 def dbc_text() -> str:
     """Return the text of the packaged DBC file."""
-    return (resources.files("armreg_embedded.dbc") / "armreg.dbc").read_text(encoding="utf-8")
+    return (resources.files("dbc") / "armreg.dbc").read_text(encoding="utf-8")
 
 
 @functools.cache
