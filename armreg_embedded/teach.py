@@ -9,6 +9,7 @@ one time grid at the feedback period.
 from __future__ import annotations
 
 import bisect
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -32,6 +33,10 @@ STILL_BAND = 0.05
 class _Trace:
     t: list[float] = field(default_factory=list)
     q: list[float] = field(default_factory=list)
+    # The range covered so far, kept as samples come: asked every cycle, it must not
+    # rescan a route that grows with the teach.
+    low: float = math.inf
+    high: float = -math.inf
 
 
 class RouteRecorder:
@@ -53,10 +58,12 @@ class RouteRecorder:
         if trace is not None:
             trace.t.append(feedback.sampled)
             trace.q.append(feedback.position)
+            trace.low = min(trace.low, feedback.position)
+            trace.high = max(trace.high, feedback.position)
 
     def travel(self) -> float:
         """Return the largest range any joint has covered so far, deg."""
-        return max((max(tr.q) - min(tr.q) for tr in self._traces.values() if tr.q), default=0.0)
+        return max((tr.high - tr.low for tr in self._traces.values() if tr.q), default=0.0)
 
     def still_since(self, now: float, window: float, band: float) -> bool:
         """Return whether every joint stayed within ``band`` deg over the last ``window`` s."""

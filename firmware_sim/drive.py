@@ -124,7 +124,7 @@ class DriveFirmware:
     @property
     def loop_period(self) -> float:
         """Control loop period, s."""
-        return 1.0 / self.params["loop_rate"]
+        return 1.0 / self.params.values["loop_rate"]
 
     @property
     def rejected_frames(self) -> int:
@@ -232,7 +232,7 @@ class DriveFirmware:
         return self._due_frames(now)
 
     def _measure(self, now: float, encoder_counts: int) -> None:
-        position = counts_to_deg(encoder_counts, self.params["counts_per_rev"])
+        position = counts_to_deg(encoder_counts, self.params.values["counts_per_rev"])
         if self._last_tick is not None and now > self._last_tick:
             dt = now - self._last_tick
             raw = (position - self.position) / dt
@@ -245,7 +245,7 @@ class DriveFirmware:
         self._last_tick = now
 
     def _supervise(self, now: float) -> None:
-        watchdog = self.params["watchdog_timeout"]
+        watchdog = self.params.values["watchdog_timeout"]
         if self._last_host_frame is not None and now - self._last_host_frame > watchdog:
             self._last_host_frame = None  # one expiry, one fault
             self._checker.resync()
@@ -254,7 +254,7 @@ class DriveFirmware:
             self._enter_fault_reaction(FaultCode.WATCHDOG, now)
         if self.state is not PowerState.ENABLED:
             return
-        if abs(self.velocity) > self.params["velocity_limit"]:
+        if abs(self.velocity) > self.params.values["velocity_limit"]:
             self._enter_fault_reaction(FaultCode.VELOCITY_LIMIT, now)
         elif self.mode is not DriveMode.FREE and self._beyond_soft_limits():
             self._enter_fault_reaction(FaultCode.POSITION_LIMIT, now)
@@ -263,13 +263,13 @@ class DriveFirmware:
         # Outside the soft window and still moving out; a joint at rest on a limit, or one
         # coming back inside, is left alone.
         moving = self.velocity if abs(self.velocity) >= STOPPED_SPEED else 0.0
-        return ((self.position < self.params["position_min"] and moving < 0)
-                or (self.position > self.params["position_max"] and moving > 0))
+        return ((self.position < self.params.values["position_min"] and moving < 0)
+                or (self.position > self.params.values["position_max"] and moving > 0))
 
     def _control(self, now: float) -> float:
         if self.state not in _ACTIVE:
             return 0.0
-        limit = self.params["voltage_limit"]
+        limit = self.params.values["voltage_limit"]
         if self.state is PowerState.ENABLED:
             if self.mode is DriveMode.FREE:
                 return 0.0
@@ -282,7 +282,8 @@ class DriveFirmware:
         sp = self._setpoint
         ahead = min(max(now - sp.received, 0.0), SETPOINT_EXTRAPOLATION)
         reference = sp.position + sp.velocity * ahead
-        return min(max(reference, self.params["position_min"]), self.params["position_max"])
+        values = self.params.values
+        return min(max(reference, values["position_min"]), values["position_max"])
 
     def _position_loop(self, reference: float, feedforward: float) -> float:
         """Run the position law (``dbc.drive_law``) on the measured angle."""
@@ -295,7 +296,7 @@ class DriveFirmware:
         stop = self._stop
         # Standstill from the encoder itself: over the window the joint moved no more than
         # STOPPED_SPEED allows plus one count. A differentiated velocity is too noisy for it.
-        quantum = 360.0 / self.params["counts_per_rev"]
+        quantum = 360.0 / self.params.values["counts_per_rev"]
         if (stop.stopped_since is None
                 or abs(self.position - stop.anchor) > STOPPED_SPEED * STOPPED_TIME + quantum):
             stop.stopped_since, stop.anchor = now, self.position
@@ -314,7 +315,7 @@ class DriveFirmware:
             # Near standstill the estimate is mostly encoder quantisation: braking on it would
             # push the joint back and forth. Friction holds it.
             return 0.0
-        return saturate(-self.params["stop_gain"] * self.velocity, limit)
+        return saturate(-self.params.values["stop_gain"] * self.velocity, limit)
 
     # -- frames out -------------------------------------------------------------------------
 
@@ -322,7 +323,7 @@ class DriveFirmware:
         schedule = self._schedule
         frames, schedule.pending = schedule.pending, []
         if now >= schedule.next_feedback:
-            schedule.next_feedback = now + self.params["feedback_period"] - 1e-9
+            schedule.next_feedback = now + self.params.values["feedback_period"] - 1e-9
             frames.append(self._builder.build(
                 "FEEDBACK", self.node_id, now, position=self.position,
                 velocity=protocol.within_range("FEEDBACK", "velocity", self.velocity),
@@ -346,7 +347,7 @@ class DriveFirmware:
             protocol_version=protocol.protocol_version(), dbc_hash=protocol.dbc_hash32())
 
     def _at_hard_limit(self) -> bool:
-        quantum = 360.0 / self.params["counts_per_rev"]
+        quantum = 360.0 / self.params.values["counts_per_rev"]
         return (self.position <= self.joint.min_deg + quantum
                 or self.position >= self.joint.max_deg - quantum)
 

@@ -9,6 +9,7 @@ joints move together, as the coupled links of a real arm do.
 
 from __future__ import annotations
 
+import bisect
 from array import array
 from collections.abc import Sequence
 
@@ -25,6 +26,11 @@ from firmware_sim.plant import DriveJoint, PlantConfig
 #: Where a joint rests at power-up without a hand route: at 0 deg, but at least this far, deg,
 #: from its hard stops.
 HOME_CLEARANCE = 10.0
+
+
+#: The ground truth the embedded simulator keeps, s of virtual time: the longest session the
+#: demo's evaluation judges, with room to spare.
+TRUTH_KEPT = 3600.0
 
 
 def home_angle(joint: DriveJoint) -> float:
@@ -121,22 +127,48 @@ class TruthRecorder:
     """The true joint angles at every drive tick, for judging the host afterwards.
 
     The host never reads it while a session runs: it is what the embedded simulator knows and
-    the encoders only approximate.
+    the encoders only approximate. It keeps the last ``keep_seconds`` at least and never more
+    than twice that (32 bytes per tick: an hour at 1 kHz is 115 MB), so a simulator that runs
+    for a shift in real time stays within bounds.
+
+    Parameters
+    ----------
+    joint_count : int
+        Joints recorded.
+    keep_seconds : float
+        Shortest history kept, s.
     """
 
-    def __init__(self, joint_count: int) -> None:
+    def __init__(self, joint_count: int, keep_seconds: float = TRUTH_KEPT) -> None:
+        self.keep_seconds = keep_seconds
         self.t = array("d")
         self.angles = [array("d") for _ in range(joint_count)]
 
     def record(self, t: float, joints: Sequence[ArmJoint]) -> None:
         """Keep the joints' true angles at time ``t``, s."""
-        self.t.append(t)
+        times = self.t
+        if times and t - times[0] > 2.0 * self.keep_seconds:
+            # Dropped in one block once the history is twice as long as kept: amortised O(1).
+            old = bisect.bisect_left(times, t - self.keep_seconds)
+            del times[:old]
+            for column in self.angles:
+                del column[:old]
+        times.append(t)
         for column, joint in zip(self.angles, joints, strict=True):
             column.append(joint.angle_deg)
 
     def angle_at(self, index: int, times: npt.ArrayLike) -> npt.NDArray[np.float64]:
-        """Return the true angle of joint ``index`` at ``times`` [deg], linear between ticks."""
+        """Return the true angle of joint ``index`` at ``times`` [deg], linear between ticks.
+
+        Raises
+        ------
+        ValueError
+            For a time before the history kept.
+        """
+        at = np.asarray(times, dtype=float)
+        if at.size and self.t and float(at.min()) < self.t[0]:
+            raise ValueError(f"the true angles before {self.t[0]:.3f} s are no longer kept "
+                             f"(the last {self.keep_seconds:g} s at least are)")
         angles: npt.NDArray[np.float64] = np.interp(
-            np.asarray(times, dtype=float), np.frombuffer(self.t),
-            np.frombuffer(self.angles[index]))
+            at, np.frombuffer(self.t), np.frombuffer(self.angles[index]))
         return angles

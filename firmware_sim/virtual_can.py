@@ -9,7 +9,6 @@ is on the wire, time-stamped with that instant. Time moves only when the owner c
 
 from __future__ import annotations
 
-import copy
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -61,6 +60,7 @@ class VirtualCanNetwork:
         self._in_flight: _InFlight | None = None
         self._idle_from = 0.0
         self._order = 0
+        self._durations: dict[tuple[int, bool], float] = {}
 
     def port(self, name: str) -> VirtualPort:
         """Return a new python-can bus attached to this wire."""
@@ -93,19 +93,32 @@ class VirtualCanNetwork:
         # Arbitration happens when the wire goes idle: the lowest ID among the waiting wins.
         if self._in_flight is not None or not self._waiting:
             return
-        start = max(self._idle_from, min(q.ready for q in self._waiting), t)
-        candidates = [q for q in self._waiting if q.ready <= start]
-        winner = min(candidates, key=lambda q: (q.msg.arbitration_id, q.order))
-        self._waiting.remove(winner)
-        duration = frame_bits(winner.msg.dlc, winner.msg.is_extended_id) / self.bitrate
+        waiting = self._waiting
+        if len(waiting) == 1:  # the common case: nothing to arbitrate
+            winner = waiting.pop()
+            start = max(self._idle_from, winner.ready, t)
+        else:
+            start = max(self._idle_from, min(q.ready for q in waiting), t)
+            winner = min((q for q in waiting if q.ready <= start),
+                         key=lambda q: (q.msg.arbitration_id, q.order))
+            waiting.remove(winner)
+        duration = self._duration(winner.msg.dlc, winner.msg.is_extended_id)
         self._in_flight = _InFlight(start + duration, winner)
         self.busy_time += duration
         self.frames += 1
 
+    def _duration(self, dlc: int, extended: bool) -> float:
+        """Return how long a frame occupies the wire, s (worst-case stuffing)."""
+        key = (dlc, extended)
+        duration = self._durations.get(key)
+        if duration is None:
+            duration = self._durations[key] = frame_bits(dlc, extended) / self.bitrate
+        return duration
+
     def _deliver(self, done: _InFlight) -> None:
         for port in self._ports:
             if port is not done.queued.sender or port.receive_own_messages:
-                received = copy.copy(done.queued.msg)
+                received = done.queued.msg.__copy__()
                 received.timestamp = done.end
                 received.is_rx = port is not done.queued.sender
                 received.channel = port.channel_info
