@@ -7,23 +7,21 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from collections.abc import Iterator
+from contextlib import ExitStack
 from pathlib import Path
 
 import pytest
 from mcap.reader import make_reader
 
+from firmware_sim.netns import NamespaceUnavailableError, network_namespace
+from firmware_sim.netns import inside as netns_inside
 from firmware_sim.plant import IDEAL_PLANT
 from tests.test_playback import _true_profile
 
 CHANNEL = "239.74.163.2"
-
-
-def _ip(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, check=False)
 
 
 def _unavailable(reason: str) -> None:
@@ -33,29 +31,14 @@ def _unavailable(reason: str) -> None:
     pytest.skip(reason)
 
 
-def _first_on_the_cpu() -> list[str]:
-    """Return the command prefix that runs a process before the machine's other work."""
-    if shutil.which("chrt") and subprocess.run(["chrt", "-r", "10", "true"],
-                                               capture_output=True, check=False).returncode == 0:
-        return ["chrt", "-r", "10"]
-    return ["nice", "-n", "-10"]
-
-
 @pytest.fixture
 def netns() -> Iterator[str]:
-    name = f"armreg-test-{os.getpid()}"
-    made = _ip("netns", "add", name)
-    if made.returncode != 0:
-        _unavailable(f"cannot make a network namespace here: {made.stderr.strip()}")
-    try:
-        for args in (("link", "set", "lo", "up"), ("link", "set", "lo", "multicast", "on"),
-                     ("route", "add", "239.0.0.0/8", "dev", "lo")):
-            result = _ip("netns", "exec", name, "ip", *args)
-            if result.returncode != 0:
-                _unavailable(f"cannot set up the namespace: {result.stderr.strip()}")
+    with ExitStack() as stack:
+        try:
+            name = stack.enter_context(network_namespace(f"armreg-test-{os.getpid()}"))
+        except NamespaceUnavailableError as exc:
+            _unavailable(str(exc))
         yield name
-    finally:
-        _ip("netns", "del", name)
 
 
 def test_host_designs_and_steps_the_drives_of_another_process(netns: str, tmp_path: Path) -> None:
@@ -67,7 +50,7 @@ def test_host_designs_and_steps_the_drives_of_another_process(netns: str, tmp_pa
     # (real-time round-robin where allowed: under `nice` alone the host was still starved
     # for over the 200 ms watchdog), and the drives time to outlive a host slowed down by
     # the load (the test ends them anyway).
-    inside = ["ip", "netns", "exec", netns, *_first_on_the_cpu()]
+    inside = netns_inside(netns)
     truth = tmp_path / "truth.mcap"
     drives = subprocess.Popen(
         [*inside, sys.executable, "-m", "firmware_sim", *bus, "--duration", "90",
