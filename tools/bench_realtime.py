@@ -147,6 +147,11 @@ class Child:
         return self
 
     @property
+    def started(self) -> bool:
+        """True once it has been started."""
+        return self._proc is not None
+
+    @property
     def pid(self) -> int:
         """Its process id."""
         assert self._proc is not None
@@ -401,10 +406,10 @@ def realtime_run(data: Path, plant: Path, route: str, seconds: float, work: Path
         finally:
             sim.signal(15)  # the simulator finishes its ground-truth log on SIGTERM
             sim.wait(timeout=30.0)
-            if host.usage is None:
+            if host.started and host.usage is None:
                 host.signal(9)
                 host.wait(timeout=10.0)
-    assert host.usage is not None and sim.usage is not None
+    assert host.usage is not None and sim.usage is not None  # both reaped above
     return {"host": host, "sim": sim, "host_logs": host_logs, "truth": truth,
             "samples": samples, "process_names": names}
 
