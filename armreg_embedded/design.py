@@ -48,6 +48,7 @@ from dbc.drive_law import (
     measured_angle,
 )
 from dbc.joint_equation import JointEquation
+from dbc.parameters import DEFAULT_LOOP_HZ
 
 Array = NDArray[np.floating[Any]]
 
@@ -89,7 +90,7 @@ class DesignSpec:
     pot: float = 0.05
     ts: float = 0.12
     b_multiplier: float = 10.0
-    loop_hz: float = 1000.0
+    loop_hz: float = DEFAULT_LOOP_HZ
     v_limit: float = 48.0
     filter_ratio: float = 1.0
     pot_tolerance: float = 0.005

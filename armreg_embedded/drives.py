@@ -30,6 +30,7 @@ from dbc.protocol import (
     PowerState,
     Rejection,
 )
+from dbc.timing import period
 from dbc.typechecking import NodeId
 
 #: A drive whose status has not been seen for this many status periods is missing.
@@ -196,15 +197,15 @@ class DriveGroup:
         self.clients = {n: DriveClient(n) for n in self.nodes}
         self.host_state = host_state
         self.streaming = False
-        self.cycle_period = protocol.cycle_time("SETPOINT", self.nodes[0]) or 0.002
+        self.cycle_period = period("SETPOINT", self.nodes[0])
         self.frame_hooks: list[Callable[[can.Message, bool], None]] = []
         self.feedback_hooks: list[Callable[[NodeId, Feedback], None]] = []
         self.rejections: list[Rejection] = []
         self._builder = FrameBuilder()
         self._checker = FrameChecker(
             protocol.frame_ids(self.nodes, [f"DRIVE{n}" for n in self.nodes]))
-        self._heartbeat_period = protocol.cycle_time("HOST_HEARTBEAT") or 0.05
-        self._status_period = protocol.cycle_time("STATUS", self.nodes[0]) or 0.05
+        self._heartbeat_period = period("HOST_HEARTBEAT")
+        self._status_period = period("STATUS", self.nodes[0])
         self._next_heartbeat = 0.0
         self._last_rx = -1.0
         self._burst_start = 0.0

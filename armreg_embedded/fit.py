@@ -14,6 +14,7 @@ from scipy.optimize import brentq, least_squares
 
 from dbc.drive_law import p_output, proportional
 from dbc.joint_equation import JointEquation, friction_direction, zoh_coefficients
+from dbc.parameters import DEFAULT_LOOP_HZ
 
 FloatArray = NDArray[np.float64]
 
@@ -59,7 +60,7 @@ class StepResponse:
     p_gain: float
     v_max: float
     quantum_deg: float
-    loop_hz: float = 1000.0
+    loop_hz: float = DEFAULT_LOOP_HZ
     start_error_deg: float = 0.0
 
     def __post_init__(self) -> None:

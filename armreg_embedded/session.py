@@ -70,6 +70,7 @@ from armreg_embedded.session_log import (
 )
 from armreg_embedded.supervisor import StateChange, Supervisor, SupervisorState
 from armreg_embedded.teach import STILL_BAND, STILL_TIME, Jogger, RouteRecorder
+from dbc.parameters import PARAMETERS
 from dbc.protocol import DriveCommand, DriveMode, FaultCode, PowerState
 from dbc.typechecking import NodeId
 
@@ -782,8 +783,8 @@ BRAKING_POLE_RATIO = 3.0
 
 def drive_parameters(design: PidGains, model: dict[str, Any]) -> dict[str, float]:
     """Return the drive parameters of a design (and the braking gain from the model)."""
-    stop_gain = min(max(BRAKING_POLE_RATIO * model.get("a", 0.0) / model.get("K", 1.0), 0.01),
-                    10.0)
+    stop_gain = PARAMETERS["stop_gain"].clamp(
+        BRAKING_POLE_RATIO * model.get("a", 0.0) / model.get("K", 1.0))
     values = {**design.parameters(), "stop_gain": stop_gain}
     return {k: values[k] for k in GAIN_KEYS}
 

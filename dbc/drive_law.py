@@ -32,6 +32,8 @@ from typing import Any, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
+from dbc.parameters import DEFAULT_LOOP_HZ
+
 #: A signal: one value per tick, or a whole sequence of ticks at once.
 Signal = TypeVar("Signal", float, NDArray[np.floating[Any]])
 
@@ -139,7 +141,7 @@ class LoopGains:
     beta: float = 1.0
     gamma: float = 1.0
     tf: float = 0.0
-    loop_hz: float = 1000.0
+    loop_hz: float = DEFAULT_LOOP_HZ
     v_limit: float = 48.0
 
     @property

@@ -17,7 +17,7 @@ import math
 import time
 from pathlib import Path
 
-from dbc import protocol
+from dbc import protocol, timing
 from dbc.protocol import DriveCommand, DriveMode, Frame, FrameBuilder, FrameChecker
 from firmware_sim.embedded import EmbeddedSimulator
 from firmware_sim.plant import load_plant
@@ -27,8 +27,8 @@ def run(sim_seconds: float, plant_file: Path | None = None) -> dict[str, float]:
     """Run the benchmark for ``sim_seconds`` of virtual time; return its figures."""
     plant = load_plant(plant_file)
     nodes = [j.node_id for j in plant.joints]
-    period = protocol.cycle_time("SETPOINT", nodes[0]) or 0.002
-    heartbeat = protocol.cycle_time("HOST_HEARTBEAT") or 0.05
+    period = timing.period("SETPOINT", nodes[0])
+    heartbeat = timing.period("HOST_HEARTBEAT")
     with EmbeddedSimulator(plant) as sim:
         builder = FrameBuilder()
         checker = FrameChecker(protocol.frame_ids(nodes, [f"DRIVE{n}" for n in nodes]))
