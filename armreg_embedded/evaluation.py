@@ -16,9 +16,9 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from armreg_embedded.phases.playback import PlaybackResult
 from armreg_embedded.report import PAPER_TABLE2_RMS, table
 from armreg_embedded.route import Route
-from armreg_embedded.session import PlaybackResult
 from dbc.typechecking import NodeId
 
 FloatArray = NDArray[np.float64]

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from armreg_embedded.drives import Feedback, SetPoint, first_tick_after
+from armreg_embedded.cycle import Feedback, SetPoint, first_tick_after
 from armreg_embedded.fit import FitResult, StepResponse, fit_joint
 from dbc.typechecking import NodeId
 

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.signal import savgol_filter
 
-from armreg_embedded.drives import FRAME_TIME, Feedback, SetPoint
+from armreg_embedded.cycle import FRAME_TIME, Feedback, SetPoint
 from armreg_embedded.route import Route
 from dbc.typechecking import NodeId
 

@@ -11,10 +11,12 @@ import json
 import math
 import os
 import tempfile
-from dataclasses import dataclass, field
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from armreg_embedded.fit import JointModel
 from dbc.typechecking import NodeId
 
 PROFILE_FORMAT = "armreg-profile"
@@ -26,6 +28,8 @@ MODEL_KEYS = ("K", "a", "coulomb", "K_std", "a_std", "coulomb_std")
 #: first, the rest is checked against it).
 GAIN_KEYS = ("loop_rate", "kp", "ki", "kd", "setpoint_weight_p", "setpoint_weight_d",
              "derivative_filter", "stop_gain")
+#: What a gains record carries besides the parameters (each optional).
+GAIN_RECORDS = ("source", "spec", "verification", "provenance")
 
 
 class ProfileError(ValueError):
@@ -33,22 +37,116 @@ class ProfileError(ValueError):
 
 
 @dataclass(frozen=True)
-class JointRecord:
-    """What the profile holds for one joint.
+class IdentifiedModel(JointModel):
+    """A joint's identified model with where it comes from.
+
+    The :class:`~armreg_embedded.fit.JointModel` fields: ``K`` [deg/s² per V], ``a`` [1/s],
+    ``coulomb`` [V] and their standard uncertainties.
 
     Attributes
     ----------
-    model : dict or None
-        ``K`` [deg/s² per V], ``a`` [1/s], ``coulomb`` [V] and their uncertainties, with
-        ``provenance`` (session, date, fit quality) and the fit's detail.
-    gains : dict or None
-        The drive parameters of the design (``kp`` [V/deg], ``ki`` [V/(deg s)], ``kd``
-        [V s/deg], set-point weights, ``derivative_filter`` [s], ``loop_rate`` [Hz]) with the
-        spec, its verification and provenance.
+    provenance : dict or None
+        Session, date, fit quality and plan of the identification; None if not known.
     """
 
-    model: dict[str, Any] | None = None
-    gains: dict[str, Any] | None = None
+    provenance: dict[str, Any] | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        """Return the model as the profile file holds it."""
+        record: dict[str, Any] = {key: getattr(self, key) for key in MODEL_KEYS}
+        if self.provenance is not None:
+            record["provenance"] = self.provenance
+        return record
+
+    @classmethod
+    def from_json(cls, record: Any, where: str) -> IdentifiedModel:
+        """Return a model from its profile record, checked.
+
+        Raises
+        ------
+        ProfileError
+            Naming ``where`` and the key that is wrong.
+        """
+        _check_numbers(record, MODEL_KEYS, where)
+        return cls(**{key: float(record[key]) for key in MODEL_KEYS},
+                   provenance=record.get("provenance"))
+
+
+@dataclass(frozen=True)
+class DriveGains:
+    """A joint's designed drive parameters, with the design they come from.
+
+    Attributes
+    ----------
+    loop_rate : float
+        Control-loop rate the gains are discrete for, Hz.
+    kp, ki, kd : float
+        Proportional [V/deg], integral [V/(deg s)] and derivative [V s/deg] gains.
+    setpoint_weight_p, setpoint_weight_d : float
+        Set-point weights of the P and D terms, in [0, 1].
+    derivative_filter : float
+        Derivative filter time constant, s.
+    stop_gain : float
+        Braking gain of the controlled stop, V s/deg.
+    source : str or None
+        What made them ("pole placement", "paper eq. 9").
+    spec, verification, provenance : dict or None
+        The design spec, its verification by python-control, and session and date.
+    """
+
+    loop_rate: float
+    kp: float
+    ki: float
+    kd: float
+    setpoint_weight_p: float
+    setpoint_weight_d: float
+    derivative_filter: float
+    stop_gain: float
+    source: str | None = None
+    spec: dict[str, Any] | None = None
+    verification: dict[str, Any] | None = None
+    provenance: dict[str, Any] | None = None
+
+    @classmethod
+    def from_parameters(cls, values: Mapping[str, float]) -> DriveGains:
+        """Return the gains among drive parameters keyed by DBC name (others are ignored)."""
+        return cls(loop_rate=float(values["loop_rate"]), kp=float(values["kp"]),
+                   ki=float(values["ki"]), kd=float(values["kd"]),
+                   setpoint_weight_p=float(values["setpoint_weight_p"]),
+                   setpoint_weight_d=float(values["setpoint_weight_d"]),
+                   derivative_filter=float(values["derivative_filter"]),
+                   stop_gain=float(values["stop_gain"]))
+
+    def parameters(self) -> dict[str, float]:
+        """Return the drive parameters to download, by DBC name, in download order."""
+        return {key: getattr(self, key) for key in GAIN_KEYS}
+
+    def to_json(self) -> dict[str, Any]:
+        """Return the gains as the profile file holds them."""
+        records = {key: getattr(self, key) for key in GAIN_RECORDS}
+        return {**self.parameters(), **{k: v for k, v in records.items() if v is not None}}
+
+    @classmethod
+    def from_json(cls, record: Any, where: str) -> DriveGains:
+        """Return gains from their profile record, checked.
+
+        Raises
+        ------
+        ProfileError
+            Naming ``where`` and the key that is wrong.
+        """
+        _check_numbers(record, GAIN_KEYS, where)
+        return replace(cls.from_parameters(record), source=record.get("source"),
+                       spec=record.get("spec"), verification=record.get("verification"),
+                       provenance=record.get("provenance"))
+
+
+@dataclass(frozen=True)
+class JointRecord:
+    """What the profile holds for one joint: its model and its gains (None until made)."""
+
+    model: IdentifiedModel | None = None
+    gains: DriveGains | None = None
 
 
 @dataclass(frozen=True)
@@ -57,30 +155,31 @@ class Profile:
 
     joints: dict[NodeId, JointRecord] = field(default_factory=dict)
 
-    def model(self, node: NodeId) -> dict[str, Any] | None:
-        """Return the model record of a joint, or None."""
+    def model(self, node: NodeId) -> IdentifiedModel | None:
+        """Return the identified model of a joint, or None."""
         record = self.joints.get(node)
         return record.model if record else None
 
-    def gains(self, node: NodeId) -> dict[str, Any] | None:
-        """Return the gains record of a joint, or None."""
+    def gains(self, node: NodeId) -> DriveGains | None:
+        """Return the designed gains of a joint, or None."""
         record = self.joints.get(node)
         return record.gains if record else None
 
-    def with_model(self, node: NodeId, model: dict[str, Any]) -> Profile:
+    def with_model(self, node: NodeId, model: IdentifiedModel) -> Profile:
         """Return a profile with a joint's model replaced; its old gains no longer apply."""
-        _check_numbers(model, MODEL_KEYS, f"joint {node} model")
+        _check_numbers(model.to_json(), MODEL_KEYS, f"joint {node} model")
         return Profile({**self.joints, node: JointRecord(model, None)})
 
-    def with_gains(self, node: NodeId, gains: dict[str, Any]) -> Profile:
+    def with_gains(self, node: NodeId, gains: DriveGains) -> Profile:
         """Return a profile with a joint's gains replaced."""
-        _check_numbers(gains, GAIN_KEYS, f"joint {node} gains")
+        _check_numbers(gains.to_json(), GAIN_KEYS, f"joint {node} gains")
         return Profile({**self.joints, node: JointRecord(self.model(node), gains)})
 
     def to_json(self) -> dict[str, Any]:
         """Return the profile as the JSON document written to disk."""
         return {"format": PROFILE_FORMAT, "version": PROFILE_VERSION,
-                "joints": {str(n): {"model": r.model, "gains": r.gains}
+                "joints": {str(n): {"model": None if r.model is None else r.model.to_json(),
+                                    "gains": None if r.gains is None else r.gains.to_json()}
                            for n, r in sorted(self.joints.items())}}
 
     def save(self, path: Path) -> None:
@@ -135,11 +234,9 @@ class Profile:
                 raise ProfileError(f"joint {key!r} is not a node id with an object")
             node = int(key)
             model, gains = entry.get("model"), entry.get("gains")
-            if model is not None:
-                _check_numbers(model, MODEL_KEYS, f"joint {node} model")
-            if gains is not None:
-                _check_numbers(gains, GAIN_KEYS, f"joint {node} gains")
-            records[node] = JointRecord(model, gains)
+            records[node] = JointRecord(
+                None if model is None else IdentifiedModel.from_json(model, f"joint {node} model"),
+                None if gains is None else DriveGains.from_json(gains, f"joint {node} gains"))
         return cls(records)
 
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from armreg_embedded.drives import Feedback, SetPoint
+from armreg_embedded.cycle import Feedback, SetPoint
 from armreg_embedded.route import Route
 from dbc.typechecking import NodeId
 

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import importlib.util
+import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
+from types import ModuleType
 
 import can
 import pytest
@@ -101,3 +105,13 @@ def true_models(plant: PlantConfig) -> dict[int, tuple[float, float, float]]:
     arm = MujocoArm(plant, REPRESENTATIVE_POSE_DEG)
     return {c.node_id: (m.K, m.a, c.coulomb_nm / c.torque_per_volt)
             for c, m in zip(arm.configs, arm.linearise(REPRESENTATIVE_POSE_DEG), strict=True)}
+
+
+def load_tool(path: Path) -> ModuleType:
+    """Load a script of tools/ (a folder of scripts, not a package) as a module."""
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up while being built
+    spec.loader.exec_module(module)
+    return module

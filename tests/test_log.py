@@ -35,9 +35,13 @@ from armreg_embedded.log_tools import (
     phases,
     write_report,
 )
+from armreg_embedded.phases.design import DesignRunner
+from armreg_embedded.phases.identify import IdentifyRunner
+from armreg_embedded.phases.playback import PlaybackResult, PlaybackRunner
+from armreg_embedded.phases.teach import TeachRunner
 from armreg_embedded.route import RouteStore
 from armreg_embedded.salvage import LogError, salvage, salvage_leftovers
-from armreg_embedded.session import DataPaths, PlaybackResult, Session
+from armreg_embedded.session import DataPaths, Session
 from armreg_embedded.simulator import open_embedded
 from dbc import protocol
 from firmware_sim.plant import load_plant
@@ -67,10 +71,10 @@ def session_log(tmp_path_factory: pytest.TempPathFactory) -> SessionRun:
     with open_embedded(PLANT) as connection, \
             Session(connection, DataPaths.under(root)) as session:
         session.start()
-        session.identify(plans)
-        session.design()
-        session.teach(ROUTE)
-        result = session.playback()
+        IdentifyRunner(session).run(plans)
+        DesignRunner(session).run()
+        TeachRunner(session).run(ROUTE)
+        result = PlaybackRunner(session).run()
     return SessionRun(session.log.path, result)
 
 
@@ -83,9 +87,10 @@ def other_log(session_log: SessionRun, tmp_path_factory: pytest.TempPathFactory)
     _true_profile(paths.profile, PLANT)
     with open_embedded(PLANT) as connection, Session(connection, paths) as session:
         session.start()
-        session.load_gains()
-        session.select_route(ROUTE)
-        session.playback()
+        DesignRunner(session).load_gains()
+        playback = PlaybackRunner(session)
+        playback.select(ROUTE)
+        playback.run()
     return session.log.path
 
 
@@ -388,6 +393,8 @@ def test_salvage_leftovers_skips_live_and_broken_ones(other_log: Path, tmp_path:
 KILLED_SESSION = """
 import sys, time
 from pathlib import Path
+from armreg_embedded.phases.design import DesignRunner
+from armreg_embedded.phases.playback import PlaybackRunner
 from armreg_embedded.session import DataPaths, Session
 from armreg_embedded.simulator import open_embedded
 
@@ -395,8 +402,9 @@ with open_embedded() as connection:
     session = Session(connection, DataPaths.under(Path(sys.argv[1])),
                       lambda text: print(text, flush=True))
     session.start()
-    session.load_gains()
-    session.select_route("seam")
+    DesignRunner(session).load_gains()
+    playback = PlaybackRunner(session)
+    playback.select("seam")
     printed = [0.0]
 
     def progress(now, run):
@@ -405,7 +413,7 @@ with open_embedded() as connection:
             printed[0] = time.monotonic()
             print(f"logged {session.log.mcap.stamp(now)}", flush=True)
 
-    session.playback(override=0.25, operator=progress)
+    playback.run(override=0.25, operator=progress)
 """
 
 #: What a kill may cost, s of wall time: the writer's flush interval, plus time for the last

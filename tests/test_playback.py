@@ -11,10 +11,14 @@ import pytest
 
 from armreg_embedded.design import DesignSpec, design_pid
 from armreg_embedded.identify import paper_plan
+from armreg_embedded.phases.design import DesignRunner, drive_gains
+from armreg_embedded.phases.identify import IdentifyRunner
+from armreg_embedded.phases.playback import PlaybackRunner
+from armreg_embedded.phases.teach import JogMove, TeachRunner
 from armreg_embedded.playback import Playback, PlaybackError
-from armreg_embedded.profile import Profile
+from armreg_embedded.profile import IdentifiedModel, Profile
 from armreg_embedded.route import Route, RouteError, RouteStore
-from armreg_embedded.session import DataPaths, JogMove, Session, drive_parameters
+from armreg_embedded.session import DataPaths, Session
 from armreg_embedded.simulator import EmbeddedConnection, open_embedded
 from armreg_embedded.supervisor import SupervisorState
 from dbc import protocol
@@ -33,11 +37,10 @@ def _true_profile(path: Path, plant_file: Path | None = None) -> None:
     models = true_models(plant)
     for joint in plant.joints:
         gain, a, coulomb = models[joint.node_id]
-        model = {"K": gain, "a": a, "coulomb": coulomb, "K_std": 0.0, "a_std": 0.0,
-                 "coulomb_std": 0.0}
+        model = IdentifiedModel(gain, a, coulomb)
         design = design_pid(gain, a, DesignSpec(), 360.0 / joint.counts_per_rev)
         profile = profile.with_model(joint.node_id, model).with_gains(
-            joint.node_id, drive_parameters(design, model))
+            joint.node_id, drive_gains(design, model))
     profile.save(path)
 
 
@@ -48,7 +51,7 @@ def ready(tmp_path: Path) -> Iterator[tuple[Session, EmbeddedConnection]]:
     _true_profile(paths.profile)
     with open_embedded() as connection, Session(connection, paths) as session:
         session.start()
-        session.load_gains()
+        DesignRunner(session).load_gains()
         yield session, connection
 
 
@@ -68,8 +71,9 @@ def test_a_too_fast_route_is_slowed_not_clipped(ready: tuple[Session, EmbeddedCo
     session, _ = ready
     # 120 deg in 0.6 s: a minimum-jerk peak of 375 deg/s, far beyond what joint 1 may do.
     session.route = _sweep(120.0, 0.6, (-60.0, 30.0, 20.0))
-    result = session.playback()
-    limit = session._playback_limits(1)
+    playback = PlaybackRunner(session)
+    result = playback.run()
+    limit = playback.limits(1)
     peak = 1.875 * 120.0 / 0.6
     assert result.time_scale == pytest.approx(peak / limit.max_velocity, rel=0.01)
     refs = np.array(result.run.samples(1)["ref"])
@@ -88,10 +92,10 @@ def test_a_route_outside_the_limits_is_refused_before_any_motion(
     before = [j.angle_deg for j in connection.simulator.rack.joints]
     setpoint_ids = {protocol.frame_id("SETPOINT", n) for n in (1, 2, 3)}
     sent: list[int] = []
-    session.drives.frame_hooks.append(
+    session.drives.cycle.subscribe_frames(
         lambda msg, tx: sent.append(msg.arbitration_id) if tx else None)
     with pytest.raises(PlaybackError, match=r"joint 2 reaches 230.00 deg, outside its limits"):
-        session.playback()
+        PlaybackRunner(session).run()
     assert session.state is SupervisorState.IDLE
     assert "refused" in session.supervisor.history[-1].reason
     session.drives.run_for(0.5)
@@ -112,7 +116,7 @@ def test_a_blocked_joint_stops_all_three_and_faults(
             rack.joints[1].blocked = True
 
     with pytest.raises(PlaybackError, match=r"joint 2 is [+-]\d+\.\d+ deg off its path"):
-        session.playback(operator=jam)
+        PlaybackRunner(session).run(operator=jam)
     assert session.state is SupervisorState.FAULT
     assert session.supervisor.history[-1].reason.startswith("joint 2 is")
     session.drives.run_for(0.3)
@@ -135,11 +139,11 @@ def test_pause_resume_keep_the_path_and_override_slows(
             marks["resumed"] = now
             run.resume()
 
-    paused = session.playback(operator=operator)
+    paused = PlaybackRunner(session).run(operator=operator)
     assert max(j.rms_taught_deg for j in paused.joints) < 0.05
     t = np.array(paused.run.samples(1)["t"])
     assert t[-1] - t[0] > 2.0 + 0.9  # the pause held the arm on its path for about 1 s
-    half = session.playback(override=0.5)
+    half = PlaybackRunner(session).run(override=0.5)
     t_half = np.array(half.run.samples(1)["t"])
     assert t_half[-1] - t_half[0] == pytest.approx(4.0, abs=0.05)
 
@@ -147,7 +151,7 @@ def test_pause_resume_keep_the_path_and_override_slows(
 def test_jogging_teaches_a_route_that_holds_between_jogs(
         ready: tuple[Session, EmbeddedConnection]) -> None:
     session, _ = ready
-    route = session.teach("jogged", jog=[JogMove(1, +1, 1.0), JogMove(3, -1, 0.5)])
+    route = TeachRunner(session).run("jogged", jog=[JogMove(1, +1, 1.0), JogMove(3, -1, 0.5)])
     assert route.info["taught_by"] == "jogging"
     travel = route.q[-1] - route.q[0]
     # 1 s at 20 deg/s with 0.1 s ramps at 200 deg/s² each way: 20 deg; 0.5 s: 10 deg.
@@ -186,11 +190,12 @@ def test_other_arms_play_a_taught_weld_seam_within_a_tenth_of_a_degree(
         # Three amplitudes are enough here: test_session checks the full plan on these arms.
         plans = [replace(p, p_gain=g, steps_deg=(10.0, 30.0, 50.0))
                  for p, g in zip(paper_plan((1, 2, 3)), PLANT_P_GAINS[name], strict=True)]
-        session.identify(plans)
-        session.design(PLANT_SPECS[name])
-        session.teach("seam")
-        with_ff = session.playback()
-        without = session.playback(feedforward=False)
+        IdentifyRunner(session).run(plans)
+        DesignRunner(session).run(PLANT_SPECS[name])
+        TeachRunner(session).run("seam")
+        playback = PlaybackRunner(session)
+        with_ff = playback.run()
+        without = playback.run(feedforward=False)
     for ours, bare in zip(with_ff.joints, without.joints, strict=True):
         assert ours.rms_taught_deg <= 0.1, (name, ours)
         assert ours.rms_taught_deg < bare.rms_taught_deg, (name, ours, bare)

@@ -13,11 +13,14 @@ import numpy as np
 import pytest
 
 from armreg_embedded.cli import main
+from armreg_embedded.cycle import Feedback
 from armreg_embedded.design import DesignSpec, PidDesign
 from armreg_embedded.fit import FitResult
 from armreg_embedded.identify import IdentificationError, paper_plan
+from armreg_embedded.phases.design import DesignRunner, StepCheck
+from armreg_embedded.phases.identify import IdentifyRunner
 from armreg_embedded.profile import Profile, ProfileError
-from armreg_embedded.session import DataPaths, PhaseError, Session, StepCheck
+from armreg_embedded.session import DataPaths, PhaseError, Session
 from armreg_embedded.simulator import EmbeddedConnection, open_embedded
 from armreg_embedded.supervisor import SupervisorState, TransitionRefused
 from firmware_sim.arm import REPRESENTATIVE_POSE_DEG, MujocoArm
@@ -52,13 +55,14 @@ def identified(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Identified]
     root = tmp_path_factory.mktemp("default")
     with open_embedded() as connection, Session(connection, DataPaths.under(root)) as session:
         session.start()
-        fits = session.identify([replace(p, steps_deg=SHORT_STEPS_DEG)
-                                 for p in paper_plan((1, 2, 3))])
-        designs = session.design()
+        fits = IdentifyRunner(session).run([replace(p, steps_deg=SHORT_STEPS_DEG)
+                                            for p in paper_plan((1, 2, 3))])
+        runner = DesignRunner(session)
+        designs = runner.run()
         steps = []
         for node, design in designs.items():
             linear = 0.75 * design.verification.max_linear_step_deg
-            steps += [session.step_test(node, linear), session.step_test(node, 30.0)]
+            steps += [runner.step_test(node, linear), runner.step_test(node, 30.0)]
         states = [c.dest for c in session.supervisor.history]
     yield Identified(root, fits, designs, steps, states)
 
@@ -95,10 +99,11 @@ def test_session_went_through_identify_and_design(identified: Identified) -> Non
         gains = profile.gains(node)
         model = profile.model(node)
         assert gains is not None and model is not None
-        assert gains["kp"] == pytest.approx(identified.designs[node].kp)
-        assert gains["verification"]["overshoot_pct"] <= 5.5
-        assert model["provenance"]["steps"] == 6  # 3 amplitudes, out and back
-        assert model["provenance"]["stepping"] == "sequential"
+        assert gains.kp == pytest.approx(identified.designs[node].kp)
+        assert gains.verification is not None and model.provenance is not None
+        assert gains.verification["overshoot_pct"] <= 5.5
+        assert model.provenance["steps"] == 6  # 3 amplitudes, out and back
+        assert model.provenance["stepping"] == "sequential"
     logs = list((identified.root / "sessions").glob("*.mcap"))
     assert len(logs) == 1 and not list((identified.root / "sessions").glob("*.active"))
 
@@ -130,7 +135,7 @@ def test_other_arms_identified_within_3_percent(name: str, tmp_path: Path) -> No
         session.start()
         plans = [replace(p, p_gain=g) for p, g in zip(paper_plan((1, 2, 3)),
                                                         PLANT_P_GAINS[name], strict=True)]
-        fits = session.identify(plans)
+        fits = IdentifyRunner(session).run(plans)
     for joint in plant.joints:
         model = fits[joint.node_id].require()
         assert pytest.approx(joint.K, rel=0.03) == model.K, (name, joint.node_id)
@@ -145,7 +150,7 @@ def test_sequential_identification_holds_the_others_with_their_hold_gains(
     with open_embedded(plant_file) as connection, \
             Session(connection, DataPaths.under(tmp_path)) as session:
         session.start()
-        fits = session.identify(plans)
+        fits = IdentifyRunner(session).run(plans)
         # Joint 3 stepped last: joints 1 and 2 were held by their hold gains meanwhile.
         assert session.drives.read_param(1, "kp") == pytest.approx(plans[0].hold_gain)
         assert session.drives.read_param(3, "kp") == pytest.approx(plans[2].p_gain)
@@ -156,11 +161,11 @@ def test_sequential_identification_holds_the_others_with_their_hold_gains(
 def test_out_of_order_triggers_are_refused_with_their_reason(tmp_path: Path) -> None:
     with open_embedded() as connection, Session(connection, DataPaths.under(tmp_path)) as s:
         with pytest.raises(TransitionRefused, match="drives not discovered"):
-            s.identify()
+            IdentifyRunner(s).run()
         s.start()
         with pytest.raises(TransitionRefused,
                            match=r"no identified model for joint\(s\) \[1, 2, 3\]"):
-            s.design()
+            DesignRunner(s).run()
         with pytest.raises(TransitionRefused, match="no verified gains"):
             s.supervisor.playback("operator asked")
         assert s.state is SupervisorState.IDLE
@@ -176,10 +181,10 @@ def test_drive_lost_mid_identification_faults_and_keeps_the_profile(
         s.start()
         rack = connection.simulator.rack
         pull_at = connection.clock.now() + 3.0
-        s.drives.feedback_hooks.append(
+        s.drives.cycle.subscribe_feedback(
             lambda node, feedback: rack.unplug(2) if feedback.t > pull_at else None)
         with pytest.raises(PhaseError, match="drive 2 missed 3 heartbeats"):
-            s.identify()
+            IdentifyRunner(s).run()
         assert s.state is SupervisorState.FAULT
         assert "drive 2 missed 3 heartbeats" in s.supervisor.history[-1].reason
         # Three status periods (50 ms) after the drive fell silent, and not much later.
@@ -194,7 +199,7 @@ def test_a_blocked_joint_is_refused_and_changes_nothing(tmp_path: Path) -> None:
         s.start()
         plans = [replace(p, steps_deg=(5.0, 10.0)) for p in paper_plan((1, 2, 3))]
         with pytest.raises(IdentificationError, match="joint 3"):
-            s.identify(plans)
+            IdentifyRunner(s).run(plans)
         assert s.state is SupervisorState.IDLE
         assert "identification refused" in s.supervisor.history[-1].reason
     assert not (tmp_path / "profile.json").exists()
@@ -239,7 +244,7 @@ def test_impossible_spec_is_refused_and_nothing_downloaded(identified: Identifie
     with open_embedded() as connection, Session(connection, DataPaths.under(tmp_path)) as s:
         s.start()
         with pytest.raises(ValueError, match="joint 1"):
-            s.design(DesignSpec(b_multiplier=0.1))  # b far too small: Kd < 0
+            DesignRunner(s).run(DesignSpec(b_multiplier=0.1))  # b far too small: Kd < 0
         assert s.verified_gains == set()
         assert s.drives.read_param(1, "kp") == 0.0
     assert (tmp_path / "profile.json").read_bytes() == before
@@ -274,15 +279,15 @@ def test_an_estop_from_another_node_mid_phase_goes_to_estop(tmp_path: Path) -> N
         press_at = connection.clock.now() + 1.0
         pressed: list[bool] = []
 
-        def press(node: int, feedback: object) -> None:
+        def press(node: int, feedback: Feedback) -> None:
             if not pressed and connection.clock.now() > press_at:
                 pressed.append(True)
                 pendant.send(FrameBuilder().build("ESTOP", None, connection.clock.now(),
                                                   source=1))
 
-        s.drives.feedback_hooks.append(press)
+        s.drives.cycle.subscribe_feedback(press)
         with pytest.raises(PhaseError, match="fault ESTOP"):
-            s.identify()
+            IdentifyRunner(s).run()
         assert s.state is SupervisorState.ESTOP
         assert "E-stop reported by drive(s) [1, 2, 3]" in s.supervisor.history[-1].reason
         pendant.shutdown()
@@ -315,9 +320,9 @@ def test_the_papers_gains_can_be_loaded_for_comparison(identified: Identified,
     shutil.copy(identified.root / "profile.json", tmp_path / "profile.json")
     with open_embedded() as connection, Session(connection, DataPaths.under(tmp_path)) as s:
         s.start()
-        designs = s.design(paper_gains=True)
+        designs = DesignRunner(s).run(paper_gains=True)
         assert s.drives.read_param(3, "ki") == pytest.approx(0.0322, rel=1e-6)
         # The paper's tuned PD/PID is far slower than the spec: the verification says so.
         assert not any(d.verification.meets_spec for d in designs.values())
     gains = Profile.load(tmp_path / "profile.json").gains(1)
-    assert gains is not None and gains["source"] == "paper eq. 9"
+    assert gains is not None and gains.source == "paper eq. 9"

@@ -12,6 +12,10 @@ import numpy as np
 
 from armreg_embedded.design import DesignSpec
 from armreg_embedded.evaluation import RunEvaluation, evaluate, evaluation_table
+from armreg_embedded.phases.design import DesignRunner
+from armreg_embedded.phases.identify import IdentifyRunner, fit_record
+from armreg_embedded.phases.playback import PlaybackResult, PlaybackRunner
+from armreg_embedded.phases.teach import TeachRunner
 from armreg_embedded.report import (
     PAPER_EQ8_MODELS,
     formula_notes,
@@ -21,7 +25,7 @@ from armreg_embedded.report import (
     tracking_table,
 )
 from armreg_embedded.route import Route
-from armreg_embedded.session import DataPaths, PlaybackResult, Session, fit_record
+from armreg_embedded.session import DataPaths, Session
 from armreg_embedded.simulator import EmbeddedConnection, Linearisation, open_embedded
 from armreg_embedded.subparsers.design import design_and_report
 from armreg_embedded.subparsers.identify import add_plan_arguments, plans_from
@@ -68,14 +72,14 @@ def _do_demo(args: argparse.Namespace) -> int:
         try:
             session.start()
             pose = [session.position(n) for n in session.drives.nodes]
-            fits = session.identify(plans_from(args, session.drives.nodes),
-                                    sequential=not args.simultaneous)
+            fits = IdentifyRunner(session).run(plans_from(args, session.drives.nodes),
+                                               sequential=not args.simultaneous)
             print(models_table({n: fit_record(f) for n, f in fits.items()}))
             print("paper's formula method on the representative steps:")
             print(formula_notes(fits))
             spec = DesignSpec()
             design_and_report(session, spec, paper_gains=False, step_test=True)
-            route = session.teach(DEMO_ROUTE)
+            route = TeachRunner(session).run(DEMO_ROUTE)
             runs = _playbacks(session, connection, route, spec)
         finally:
             log = session.close()
@@ -106,33 +110,34 @@ Run = tuple[str, PlaybackResult, Route, dict[str, Any]]
 def _playbacks(session: Session, connection: EmbeddedConnection, route: Route,
                spec: DesignSpec) -> list[Run]:
     """Play the taught route as designed and under every robustness condition."""
+    playback, design = PlaybackRunner(session), DesignRunner(session)
     ours = {"gains": "ours", "payload_kg": 0.0}
     runs: list[Run] = [
-        ("ours, feed-forward", session.playback(feedforward=True), route,
+        ("ours, feed-forward", playback.run(feedforward=True), route,
          {**ours, "feedforward": True}),
-        ("ours, no feed-forward", session.playback(feedforward=False), route,
+        ("ours, no feed-forward", playback.run(feedforward=False), route,
          {**ours, "feedforward": False})]
     far = Route(FAR_ROUTE, route.t, route.q + np.array(FAR_OFFSET_DEG),
                 {"taught_by": f"{DEMO_ROUTE} moved by {FAR_OFFSET_DEG} deg"})
     session.routes.save(far)
-    session.select_route(FAR_ROUTE)
-    runs.append(("ours, far route", session.playback(tolerance=EVALUATION_TOLERANCE_DEG), far,
+    playback.select(FAR_ROUTE)
+    runs.append(("ours, far route", playback.run(tolerance=EVALUATION_TOLERANCE_DEG), far,
                  {**ours, "feedforward": True, "offset_deg": list(FAR_OFFSET_DEG)}))
-    session.select_route(DEMO_ROUTE)
+    playback.select(DEMO_ROUTE)
     if connection.mount_payload(PAYLOAD_KG):
         session.note("info", f"a {PAYLOAD_KG:g} kg payload mounted at the tool")
-        runs.append(("ours, payload", session.playback(tolerance=EVALUATION_TOLERANCE_DEG),
+        runs.append(("ours, payload", playback.run(tolerance=EVALUATION_TOLERANCE_DEG),
                      route,
                      {**ours, "feedforward": True, "payload_kg": PAYLOAD_KG}))
         connection.mount_payload(0.0)
     print("the paper's eq. 9 gains on its own eq. 8 models:")
     print(paper_verification_table(spec))
-    session.design(spec, paper_gains=True)
-    runs.append(("paper eq. 9 gains", session.playback(feedforward=False,
-                                                        tolerance=EVALUATION_TOLERANCE_DEG),
+    design.run(spec, paper_gains=True)
+    runs.append(("paper eq. 9 gains", playback.run(feedforward=False,
+                                                   tolerance=EVALUATION_TOLERANCE_DEG),
                  route,
                  {"gains": "paper eq. 9", "feedforward": False, "payload_kg": 0.0}))
-    session.design(spec)  # the profile keeps our gains
+    design.run(spec)  # the profile keeps our gains
     return runs
 
 
@@ -144,11 +149,11 @@ def _truth_models_table(session: Session, linear: list[Linearisation]) -> str:
     """Tabulate the identified models beside the arm's true linearisation and eq. 8."""
     rows: list[list[object]] = []
     for node, true in zip(session.drives.nodes, linear, strict=True):
-        model = session.profile.model(node) or {}
+        model = session.profile.model(node)
+        gain, a = (model.K, model.a) if model is not None else (np.nan, np.nan)
         paper = PAPER_EQ8_MODELS.get(node)
-        rows.append([node, model.get("K"), model.get("a"), true.K, true.a, true.inertia,
-                     100.0 * (model.get("K", np.nan) / true.K - 1.0),
-                     100.0 * (model.get("a", np.nan) / true.a - 1.0),
+        rows.append([node, gain, a, true.K, true.a, true.inertia,
+                     100.0 * (gain / true.K - 1.0), 100.0 * (a / true.a - 1.0),
                      None if paper is None else f"{paper[0]:g}/(s(s+{paper[1]:g}))"])
     return table(["joint", "K identified", "a identified", "K true", "a true", "J kg m²",
                   "K error %", "a error %", "paper eq. 8"], rows)
@@ -161,12 +166,12 @@ def _json(session: Session, evaluations: list[RunEvaluation], ours: PlaybackResu
     joints = []
     for k, node in enumerate(session.drives.nodes):
         truth, with_ff, without = main.joints[k], ours.joints[k], bare.joints[k]
+        model, gains = session.profile.model(node), session.profile.gains(node)
+        assert model is not None and gains is not None  # identified and designed by the demo
         joint: dict[str, Any] = {
             "node_id": node,
-            "model": {key: (session.profile.model(node) or {})[key]
-                      for key in ("K", "a", "coulomb")},
-            "gains": {key: (session.profile.gains(node) or {})[key]
-                      for key in ("kp", "ki", "kd")},
+            "model": {"K": model.K, "a": model.a, "coulomb": model.coulomb},
+            "gains": {"kp": gains.kp, "ki": gains.ki, "kd": gains.kd},
             "rms_deg": truth.rms_deg, "max_err_deg": truth.max_err_deg,
             "true_rms_deg": truth.true_rms_deg, "true_max_err_deg": truth.true_max_err_deg,
             "rms_vs_commanded_deg": with_ff.rms_deg, "max_vs_commanded_deg": with_ff.max_err_deg,

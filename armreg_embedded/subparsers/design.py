@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 from armreg_embedded.design import DesignSpec
+from armreg_embedded.phases.design import DesignRunner
 from armreg_embedded.report import gains_table, table, verification_table
 from armreg_embedded.session import Session
 from armreg_embedded.subparsers.common import add_bus_arguments, open_session
@@ -46,8 +47,9 @@ def spec_from(args: argparse.Namespace) -> DesignSpec:
 def design_and_report(session: Session, spec: DesignSpec, paper_gains: bool,
                       step_test: bool) -> None:
     """Design, print the gains beside the paper's and the verification, step-test on request."""
-    designs = session.design(spec, paper_gains)
-    models = {n: (m["K"], m["a"]) for n in designs if (m := session.profile.model(n))}
+    runner = DesignRunner(session)
+    designs = runner.run(spec, paper_gains)
+    models = {n: (m.K, m.a) for n in designs if (m := session.profile.model(n))}
     print(gains_table(designs, models, spec))
     print(verification_table(designs))
     if not step_test:
@@ -55,7 +57,7 @@ def design_and_report(session: Session, spec: DesignSpec, paper_gains: bool,
     rows = []
     for node, design in sorted(designs.items()):
         for amplitude in (0.75 * design.verification.max_linear_step_deg, LARGE_STEP):
-            check = session.step_test(node, amplitude)
+            check = runner.step_test(node, amplitude)
             rows.append([node, amplitude, check.overshoot_pct, check.settling_time_s,
                          check.peak_volts, check.saturated_s * 1e3])
     print("steps on the arm:")

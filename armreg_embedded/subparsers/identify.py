@@ -6,8 +6,8 @@ import argparse
 from dataclasses import replace
 
 from armreg_embedded.identify import JointPlan, paper_plan
+from armreg_embedded.phases.identify import IdentifyRunner, fit_record
 from armreg_embedded.report import formula_notes, models_table
-from armreg_embedded.session import fit_record
 from armreg_embedded.subparsers.common import add_bus_arguments, open_session
 
 
@@ -67,8 +67,8 @@ def plans_from(args: argparse.Namespace, nodes: tuple[int, ...]) -> tuple[JointP
 
 def _do_identify(args: argparse.Namespace) -> int:
     with open_session(args) as session:
-        fits = session.identify(plans_from(args, session.drives.nodes),
-                                sequential=not args.simultaneous)
+        fits = IdentifyRunner(session).run(plans_from(args, session.drives.nodes),
+                                           sequential=not args.simultaneous)
         print(models_table({n: fit_record(f) for n, f in fits.items()}))
         print("paper's formula method on the representative steps:")
         print(formula_notes(fits))

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from armreg_embedded.phases.design import DesignRunner
+from armreg_embedded.phases.playback import PlaybackRunner
 from armreg_embedded.playback import PATH_TOLERANCE
 from armreg_embedded.report import tracking_table
 from armreg_embedded.subparsers.common import add_bus_arguments, open_session
@@ -29,9 +31,9 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
 
 def _do_playback(args: argparse.Namespace) -> int:
     with open_session(args) as session:
-        session.select_route(args.route)
-        session.load_gains()
-        result = session.playback(args.override / 100.0, not args.no_feedforward,
-                                  args.tolerance)
+        runner = PlaybackRunner(session)
+        runner.select(args.route)
+        DesignRunner(session).load_gains()
+        result = runner.run(args.override / 100.0, not args.no_feedforward, args.tolerance)
         print(tracking_table([result.record()]))
     return 0

@@ -5,8 +5,10 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from armreg_embedded.phases.design import DesignRunner
+from armreg_embedded.phases.teach import JogMove, TeachRunner
 from armreg_embedded.route import RouteStore
-from armreg_embedded.session import DataPaths, JogMove
+from armreg_embedded.session import DataPaths
 from armreg_embedded.subparsers.common import add_bus_arguments, open_session
 
 
@@ -64,7 +66,7 @@ def _do_teach(args: argparse.Namespace) -> int:
         return 0
     with open_session(args) as session:
         if args.jog is not None:
-            session.load_gains()  # jogging holds the joints with the designed loops
-        route = session.teach(args.name, args.jog, args.max_duration)
+            DesignRunner(session).load_gains()  # jogging holds the joints with the designed loops
+        route = TeachRunner(session).run(args.name, args.jog, args.max_duration)
         print(f"taught {route.name}: {route.duration:.2f} s, {len(route.t)} samples")
     return 0

@@ -1,0 +1,369 @@
+"""One host cycle for all drives: poll → decode → hooks, then set-points and heartbeat out.
+
+:class:`HostCycle` is the one place frames enter and leave the host. :meth:`HostCycle.once`
+runs exactly one cycle: it takes in every frame received so far (each shown to the frame
+subscribers, checked, digested by its drive's :class:`DriveClient`, feedback shown to the
+feedback subscribers), asks the caller what to do (a phase step, a start-up step's "done?"),
+then builds the frames that decision calls for without I/O and sends them: the commanded
+set-points under the :class:`SendPolicy` in force and the heartbeat when due, each shown to
+the frame subscribers (the session log). Everything that blocks (discovery, parameter
+requests, power-state changes, a phase) is this cycle run until something holds.
+
+Subscribers are called per frame: a subscription is a hook in a plain list, so the hot path
+costs one call per subscriber and nothing else.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Generic, TypeVar
+
+import can
+
+from armreg_embedded.connection import TimeBase
+from dbc import protocol
+from dbc.protocol import (
+    DriveMode,
+    FaultCode,
+    Frame,
+    FrameBuilder,
+    FrameChecker,
+    ParamError,
+    PowerState,
+    Rejection,
+)
+from dbc.timing import period
+from dbc.typechecking import NodeId, Seconds
+
+#: Time one 8-byte frame takes on the wire at the DBC bitrate (worst-case stuffing), s.
+FRAME_TIME = protocol.frame_bits(8) / protocol.bitrate()
+
+#: Frames closer than this to back-to-back count as one burst (time-stamp resolution), s.
+BURST_GAP = 5e-6
+
+#: The host cycle runs this long after the drives' feedback ticks, s, so that its own frames
+#: and the drives' feedback (three FEEDBACK and at times three STATUS frames, 0.81 ms) never
+#: wait for each other on the bus; the host's burst (0.54 ms) ends before the next feedback.
+CYCLE_PHASE = 0.0009
+
+
+def first_tick_after(sent_at: float, tick_seen: float, loop_hz: float) -> float:
+    """Return when a drive first acts on a frame the host sent at ``sent_at``, s.
+
+    The drive acts at its first control tick after the frame arrives (one frame time after
+    it was sent); its ticks fall every loop period from ``tick_seen``, a feedback sample time.
+    """
+    loop_period = 1.0 / loop_hz
+    return tick_seen + math.ceil((sent_at + FRAME_TIME - tick_seen) / loop_period) * loop_period
+
+
+@dataclass(frozen=True)
+class Feedback:
+    """One cyclic feedback frame of a drive.
+
+    Attributes
+    ----------
+    t : float
+        Reception time, s.
+    sampled : float
+        When the drive took the sample, s: where the burst of frames it arrived in began on
+        the bus (drives send their feedback together, each waits for the ones before it).
+    position : float
+        Joint angle at encoder resolution, deg.
+    velocity : float
+        Drive's velocity estimate, deg/s.
+    voltage : float
+        Applied voltage, V.
+    saturated : bool
+        Output at its voltage limit.
+    """
+
+    t: float
+    sampled: float
+    position: float
+    velocity: float
+    voltage: float
+    saturated: bool
+
+
+@dataclass(frozen=True)
+class SetPoint:
+    """A set-point for one drive: position [deg], velocity [deg/s] and voltage [V] feed-forward."""
+
+    position: float
+    velocity: float = 0.0
+    voltage: float = 0.0
+
+
+@dataclass
+class ParamAnswer:
+    """A drive's answer to a parameter request: its error code and the value, in its unit."""
+
+    error: ParamError
+    value: float
+
+
+@dataclass
+class DriveClient:
+    """The host's view of one drive, learnt from its frames.
+
+    Attributes
+    ----------
+    node_id : int
+        The drive's node id.
+    state, mode, fault : enums or None
+        From its last STATUS (None before the first).
+    rejected_by_drive : int
+        Host frames the drive has refused so far (STATUS).
+    last_status : float or None
+        When its last STATUS arrived, s.
+    feedback : Feedback or None
+        Its last feedback.
+    version : dict or None
+        Its VERSION signals.
+    setpoint : SetPoint or None
+        The set-point last sent to it; None since it last took its own position as one.
+    answers : dict
+        Parameter answers by parameter id.
+    """
+
+    node_id: NodeId
+    state: PowerState | None = None
+    mode: DriveMode | None = None
+    fault: FaultCode = FaultCode.NONE
+    rejected_by_drive: int = 0
+    last_status: float | None = None
+    feedback: Feedback | None = None
+    version: dict[str, int] | None = None
+    setpoint: SetPoint | None = None
+    answers: dict[int, ParamAnswer] = field(default_factory=dict)
+
+    def digest(self, frame: Frame, burst_start: float) -> Feedback | None:
+        """Take in a frame from this drive; return it as Feedback if it was one."""
+        s = frame.signals
+        if frame.kind == "FEEDBACK":
+            self.feedback = Feedback(frame.timestamp, burst_start, s["position"],
+                                     s["velocity"], s["voltage"], bool(s["saturated"]))
+            return self.feedback
+        if frame.kind == "STATUS":
+            self.state = PowerState(int(s["power_state"]))
+            self.mode = DriveMode(int(s["mode"]))
+            self.fault = FaultCode(int(s["fault_code"]))
+            self.rejected_by_drive = int(s["rejected_frames"])
+            self.last_status = frame.timestamp
+        elif frame.kind == "VERSION":
+            self.version = {k: int(v) for k, v in s.items()}
+        elif frame.kind == "PARAM_RESPONSE":
+            self.answers[int(s["param_id"])] = ParamAnswer(ParamError(int(s["error"])),
+                                                           s["value"])
+        return None
+
+
+class SendPolicy(enum.Enum):
+    """When the cycle sends a drive's commanded set-point."""
+
+    #: When it differs from the one last sent (steps, holds, jogging): the drive keeps a
+    #: set-point until it gets another, and the bus stays free for the feedback.
+    ON_CHANGE = "on change"
+    #: Every cycle (a trajectory): the drive's watchdog sees the stream, and a lost frame is
+    #: replaced one cycle later.
+    STREAM = "stream"
+
+
+#: Called with a drive's node id and each of its feedback frames.
+FeedbackHook = Callable[[NodeId, Feedback], None]
+#: Called with every frame and whether the host sent it (True) or received it.
+FrameHook = Callable[[can.Message, bool], None]
+
+Hook = TypeVar("Hook", FeedbackHook, FrameHook)
+
+
+class Subscription(Generic[Hook]):
+    """A hook subscribed to the cycle; :meth:`cancel` (or leaving a ``with``) unsubscribes it.
+
+    Parameters
+    ----------
+    hooks : list
+        The cycle's subscribers of this kind.
+    hook : callable
+        The subscriber.
+    """
+
+    def __init__(self, hooks: list[Hook], hook: Hook) -> None:
+        self._hooks: list[Hook] = hooks
+        self.hook: Hook = hook
+        hooks.append(hook)
+
+    def cancel(self) -> None:
+        """Stop calling the hook (idempotent)."""
+        if self.hook in self._hooks:
+            self._hooks.remove(self.hook)
+
+    def __enter__(self) -> Subscription[Hook]:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.cancel()
+
+
+class HostCycle:
+    """The host's one cycle over all drives on one bus.
+
+    Parameters
+    ----------
+    bus : can.BusABC
+        The bus the host talks on.
+    clock : TimeBase
+        The session's clock.
+    nodes : sequence of int
+        Node ids of the drives.
+    host_state : callable
+        Returns the supervisor state value the heartbeat carries.
+
+    Attributes
+    ----------
+    clients : dict
+        The host's view of each drive, by node id.
+    rejections : list of Rejection
+        Frames the host refused (bad DLC, CRC, counter, value), oldest first.
+    period : float
+        The cycle period, the DBC's SETPOINT cycle time, s.
+    policy : SendPolicy
+        When commanded set-points are sent.
+    """
+
+    def __init__(self, bus: can.BusABC, clock: TimeBase, nodes: Sequence[NodeId],
+                 host_state: Callable[[], int]) -> None:
+        self.bus = bus
+        self.clock = clock
+        self.clients = {n: DriveClient(n) for n in nodes}
+        self.rejections: list[Rejection] = []
+        self.period = period("SETPOINT", nodes[0])
+        self.policy = SendPolicy.ON_CHANGE
+        self._host_state = host_state
+        self._commands: dict[NodeId, SetPoint] = {}
+        self._feedback_hooks: list[FeedbackHook] = []
+        self._frame_hooks: list[FrameHook] = []
+        self._builder = FrameBuilder()
+        self._checker = FrameChecker(protocol.frame_ids(nodes, [f"DRIVE{n}" for n in nodes]))
+        self._heartbeat_period = period("HOST_HEARTBEAT")
+        self._next_heartbeat = 0.0
+        self._last_rx = -1.0
+        self._burst_start = 0.0
+
+    # -- subscriptions -----------------------------------------------------------------------
+
+    def subscribe_feedback(self, hook: FeedbackHook) -> Subscription[FeedbackHook]:
+        """Call ``hook(node, feedback)`` with every feedback frame until cancelled."""
+        return Subscription(self._feedback_hooks, hook)
+
+    def subscribe_frames(self, hook: FrameHook) -> Subscription[FrameHook]:
+        """Call ``hook(msg, tx)`` with every frame received and sent until cancelled."""
+        return Subscription(self._frame_hooks, hook)
+
+    # -- set-points --------------------------------------------------------------------------
+
+    def command(self, setpoints: Mapping[NodeId, SetPoint]) -> None:
+        """Command set-points to drives; they go out in this cycle's transmit, by the policy."""
+        self._commands.update(setpoints)
+
+    def stop_commanding(self) -> None:
+        """Send no set-points any more (the drives keep the last they got)."""
+        self._commands.clear()
+
+    def release(self, nodes: Iterable[NodeId]) -> None:
+        """Forget the set-points of drives that take their own position as set-point.
+
+        A drive being enabled does: what it was last sent no longer holds, so the next
+        command goes out whatever it is.
+        """
+        for node in nodes:
+            self._commands.pop(node, None)
+            self.clients[node].setpoint = None
+
+    # -- frames ------------------------------------------------------------------------------
+
+    def build(self, kind: str, node: NodeId | None, **signals: float) -> can.Message:
+        """Build a host frame without sending it."""
+        return self._builder.build(kind, node, self.clock.now(), **signals)
+
+    def send(self, msg: can.Message) -> None:
+        """Send one frame (and show it to the frame subscribers)."""
+        msg.timestamp = self.clock.now()
+        self.bus.send(msg)
+        for hook in self._frame_hooks:
+            hook(msg, True)
+
+    def receive(self) -> None:
+        """Take in every frame received so far: decode it, show it to the subscribers."""
+        clients, feedback_hooks, frame_hooks = self.clients, self._feedback_hooks, self._frame_hooks
+        while (msg := self.bus.recv(0.0)) is not None:
+            msg.timestamp = self.clock.from_bus(msg.timestamp)
+            for frame_hook in frame_hooks:
+                frame_hook(msg, False)
+            start = msg.timestamp - FRAME_TIME
+            if abs(start - self._last_rx) > BURST_GAP:
+                self._burst_start = start
+            self._last_rx = msg.timestamp
+            result = self._checker.check(msg)
+            if isinstance(result, Rejection):
+                self.rejections.append(result)
+            elif isinstance(result, Frame) and result.node_id in clients:
+                feedback = clients[result.node_id].digest(result, self._burst_start)
+                if feedback is not None:
+                    for feedback_hook in feedback_hooks:
+                        feedback_hook(result.node_id, feedback)
+
+    def transmit(self) -> None:
+        """Send the commanded set-points the policy calls for, then the heartbeat when due."""
+        stream = self.policy is SendPolicy.STREAM
+        for node, setpoint in self._commands.items():
+            client = self.clients[node]
+            if stream or client.setpoint != setpoint:
+                client.setpoint = setpoint
+                self.send(self._setpoint_frame(node, setpoint))
+        now = self.clock.now()
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = now + self._heartbeat_period
+            self.send(self.build("HOST_HEARTBEAT", None, host_state=self._host_state()))
+
+    def _setpoint_frame(self, node: NodeId, setpoint: SetPoint) -> can.Message:
+        """Build a set-point frame, feed-forward clamped to what the DBC can carry."""
+        return self.build("SETPOINT", node, position=setpoint.position,
+                          velocity=protocol.within_range("SETPOINT", "velocity",
+                                                         setpoint.velocity),
+                          voltage=protocol.within_range("SETPOINT", "voltage",
+                                                        setpoint.voltage))
+
+    # -- the cycle ---------------------------------------------------------------------------
+
+    def once(self, decide: Callable[[Seconds], bool]) -> bool:
+        """Run one cycle: receive, ``decide(now)``, and transmit unless it says it is done.
+
+        Parameters
+        ----------
+        decide : callable
+            Called once with the time, s, after every frame is in; commands set-points
+            (:meth:`command`) and returns True when what it waited for has come.
+
+        Returns
+        -------
+        bool
+            What ``decide`` returned; nothing was sent when it returned True.
+        """
+        self.receive()
+        if decide(self.clock.now()):
+            return True
+        self.transmit()  # what decide() commanded goes out in the same cycle
+        return False
+
+    def next_cycle_after(self, now: Seconds) -> Seconds:
+        """Return when the next cycle is due after ``now``, s.
+
+        Cycles fall :data:`CYCLE_PHASE` after the drives' last feedback burst, every period.
+        """
+        anchor = self._burst_start + CYCLE_PHASE
+        return anchor + math.ceil((now + 1e-9 - anchor) / self.period) * self.period

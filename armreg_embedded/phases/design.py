@@ -1,0 +1,218 @@
+"""DESIGN as a session phase: design, verify, download and read back the gains; step tests."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from typing import Any
+
+import control
+import numpy as np
+
+from armreg_embedded.cycle import Feedback, SetPoint, first_tick_after
+from armreg_embedded.design import (
+    PAPER_EQ9_GAINS,
+    DesignError,
+    DesignSpec,
+    PidDesign,
+    PidGains,
+    design_pid,
+    verify_pid,
+)
+from armreg_embedded.drives import DriveError
+from armreg_embedded.fit import JointModel
+from armreg_embedded.phases import PhaseRunner, vars_of
+from armreg_embedded.profile import DriveGains
+from armreg_embedded.session_log import DESIGN, STEP_TEST
+from dbc.parameters import PARAMETERS
+from dbc.protocol import DriveMode, PowerState
+from dbc.typechecking import NodeId
+
+#: The controlled stop brakes with u = -g v: g puts the braking pole at this multiple of the
+#: joint's own pole a, fast but well inside the drive's velocity-estimate bandwidth.
+BRAKING_POLE_RATIO = 3.0
+
+
+@dataclass(frozen=True)
+class StepCheck:
+    """A step measured on the arm under the downloaded gains.
+
+    Attributes
+    ----------
+    node_id : int
+        The joint.
+    amplitude_deg : float
+        Step size, deg.
+    overshoot_pct : float
+        Overshoot, % of the step.
+    settling_time_s : float
+        2 % settling time, s.
+    peak_volts : float
+        Largest |applied voltage|, V.
+    saturated_s : float
+        Time the output spent at its limit, s.
+    t, y, u : list of float
+        Time from the step, s; angle from the start, deg; applied voltage, V.
+    """
+
+    node_id: NodeId
+    amplitude_deg: float
+    overshoot_pct: float
+    settling_time_s: float
+    peak_volts: float
+    saturated_s: float
+    t: list[float]
+    y: list[float]
+    u: list[float]
+
+    @classmethod
+    def measure(cls, node: NodeId, amplitude: float, start: float, t0: float,
+                samples: list[Feedback]) -> StepCheck:
+        """Compute the figures from feedback samples of the step."""
+        t = np.array([f.sampled - t0 for f in samples])
+        y = np.array([f.position - start for f in samples])
+        u = np.array([f.voltage for f in samples])
+        info = control.step_info(y / amplitude, T=t, yfinal=1.0, SettlingTimeThreshold=0.02)
+        period = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
+        return cls(node, amplitude, float(info["Overshoot"]), float(info["SettlingTime"]),
+                   float(np.max(np.abs(u))), period * sum(f.saturated for f in samples),
+                   t.tolist(), y.tolist(), u.tolist())
+
+
+class DesignRunner(PhaseRunner):
+    """Designs and downloads the gains on a session; measures steps; loads stored gains."""
+
+    def run(self, spec: DesignSpec | None = None,
+            paper_gains: bool = False) -> dict[NodeId, PidDesign]:
+        """Design (or take the paper's eq. 9) gains, verify, download and read them back.
+
+        Raises
+        ------
+        DesignError
+            If a design is impossible or fails its verification; nothing is downloaded.
+        """
+        s = self.session
+        spec = spec or DesignSpec()
+        source = "paper eq. 9" if paper_gains else "pole placement"
+        s.supervisor.design(f"{source} gains, POT {spec.pot:.1%}, ts {spec.ts:g} s, "
+                            f"b = {spec.b_multiplier:g} zd wd, {spec.loop_hz:g} Hz")
+        designs: dict[NodeId, PidDesign] = {}
+        try:
+            for node in s.drives.nodes:
+                designs[node] = self._design_joint(node, spec, paper_gains)
+        except DesignError as exc:
+            s.supervisor.finish(f"design refused: {exc}")
+            raise
+        misses = [f"joint {n}: {'; '.join(d.verification.failures)}"
+                  for n, d in designs.items() if not d.verification.meets_spec]
+        if misses:  # only the paper's gains get here: ours are refused when they miss
+            s.note("warning", f"{source} gains miss the spec on the identified models "
+                              f"({' | '.join(misses)}); downloaded as asked, for comparison")
+        s.drives.bring_to(s.drives.nodes, PowerState.READY)
+        profile = s.profile
+        for node, design in designs.items():
+            gains = replace(drive_gains(design, self._model(node)), source=source,
+                            spec=vars_of(spec), verification=verification_record(design),
+                            provenance=s.provenance())
+            s.drives.write_params(node, gains.parameters())
+            s.verified_gains.add(node)
+            profile = profile.with_gains(node, gains)
+            s.log.record("/design", DESIGN, s.clock.now(), {"node_id": node, **gains.to_json()})
+        profile.save(s.paths.profile)
+        s.profile = profile
+        s.log.profile(profile.to_json())
+        s.supervisor.finish(f"{source} gains verified and downloaded (read back)")
+        return designs
+
+    def _model(self, node: NodeId) -> JointModel:
+        model = self.session.profile.model(node)
+        if model is None:
+            raise DesignError(f"joint {node}: no model")
+        return model
+
+    def _design_joint(self, node: NodeId, spec: DesignSpec, paper_gains: bool) -> PidDesign:
+        model = self._model(node)
+        limits = self.session.limits[node]
+        spec = replace(spec, v_limit=min(spec.v_limit, limits.v_max))
+        try:
+            if not paper_gains:
+                return design_pid(model.K, model.a, spec, limits.quantum_deg)
+            gains = replace(PAPER_EQ9_GAINS[node], loop_hz=spec.loop_hz, v_limit=spec.v_limit)
+            return PidDesign(**vars(gains),
+                             verification=verify_pid(model.K, model.a, gains, spec,
+                                                     limits.quantum_deg))
+        except DesignError as exc:
+            raise DesignError(f"joint {node}: {exc}") from None
+
+    def step_test(self, node: NodeId, amplitude_deg: float,
+                  duration_s: float = 1.0) -> StepCheck:
+        """Step one joint under its downloaded gains and measure the response on the arm.
+
+        The joint steps from where it is by ``amplitude_deg`` and is brought back afterwards;
+        the figures come from its feedback frames (python-control's step_info on the data).
+        The other joints with verified gains hold where they are meanwhile: on an arm whose
+        joints couple, a compliant neighbour would swing with the step's reaction torque.
+        """
+        s = self.session
+        if node not in s.verified_gains:
+            raise DriveError(f"drive {node} has no verified gains: run design first")
+        s.supervisor.design(f"step test of joint {node}: {amplitude_deg:.3g} deg")
+        held = sorted(s.verified_gains)
+        s.drives.bring_to(held, PowerState.ENABLED, DriveMode.POSITION)
+        hold = {n: SetPoint(s.position(n)) for n in held}
+        start = s.position(node)
+        samples: list[Feedback] = []
+
+        def record(n: NodeId, feedback: Feedback) -> None:
+            if n == node:
+                samples.append(feedback)
+
+        cycle = s.drives.cycle
+        sent = s.clock.now()
+        feedback = s.drives.clients[node].feedback
+        assert feedback is not None  # position() read it
+        t0 = first_tick_after(sent, feedback.sampled, s.limits[node].loop_hz)
+        with cycle.subscribe_feedback(record):
+            cycle.command({**hold, node: SetPoint(start + amplitude_deg)})
+            s.run(lambda now: now - t0 >= duration_s)
+            cycle.command(hold)
+            s.run(lambda now: now - t0 >= 2 * duration_s)
+        s.drives.bring_to(held, PowerState.READY)
+        out = [f for f in samples if t0 <= f.sampled <= t0 + duration_s]
+        check = StepCheck.measure(node, amplitude_deg, start, t0, out)
+        s.log.record("/design/step_test", STEP_TEST, s.clock.now(), vars(check))
+        s.supervisor.finish(f"step test of joint {node}: overshoot "
+                            f"{check.overshoot_pct:.2f} %, ts {check.settling_time_s:.3f} s")
+        return check
+
+    def load_gains(self) -> None:
+        """Download the profile's gains to the drives and read them back."""
+        s = self.session
+        stored = {n: s.profile.gains(n) for n in s.drives.nodes}
+        missing = [n for n, gains in stored.items() if gains is None]
+        if missing:
+            raise DriveError(f"the profile has no gains for joint(s) {missing}: run design")
+        s.drives.bring_to(s.drives.nodes, PowerState.READY)
+        for node, gains in stored.items():
+            assert gains is not None  # refused above
+            s.drives.write_params(node, gains.parameters())
+            s.verified_gains.add(node)
+        s.note("info", "gains from the profile downloaded and read back")
+
+
+def drive_gains(design: PidGains, model: JointModel) -> DriveGains:
+    """Return the drive parameters of a design, with the braking gain from the model.
+
+    The braking gain is clamped to the range the drive accepts (the shared parameter table).
+    """
+    values = {**design.parameters(),
+              "stop_gain": PARAMETERS["stop_gain"].clamp(BRAKING_POLE_RATIO * model.a / model.K)}
+    return DriveGains.from_parameters(values)
+
+
+def verification_record(design: PidDesign) -> dict[str, Any]:
+    """Return a design's verification as a JSON-ready record (complex poles as pairs)."""
+    record = vars_of(design.verification)
+    for key in ("poles_z", "poles_s"):
+        record[key] = [[p.real, p.imag] for p in getattr(design.verification, key)]
+    return record
+

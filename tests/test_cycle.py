@@ -1,0 +1,134 @@
+"""The host cycle on its own, on a scripted bus: frames in, subscribers, set-points, heartbeat."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from types import ModuleType
+
+import can
+import pytest
+
+from armreg_embedded.cycle import Feedback, HostCycle, SendPolicy, SetPoint
+from dbc import protocol
+from dbc.protocol import FrameBuilder, RejectReason
+from dbc.timing import period
+from tests.conftest import load_tool
+
+BENCH = Path(__file__).resolve().parents[1] / "tools" / "bench_cycle.py"
+NODES = protocol.drive_nodes()
+CYCLE = period("SETPOINT", NODES[0])
+
+
+@pytest.fixture(scope="module")
+def bench() -> ModuleType:
+    return load_tool(BENCH)  # the scripted bus and clock
+
+
+@pytest.fixture
+def scripted(bench: ModuleType) -> Iterator[tuple[HostCycle, can.BusABC]]:
+    bus = bench.ScriptedBus()
+    cycle = HostCycle(bus, bench.SteppedClock(), NODES, host_state=lambda: 3)
+    yield cycle, bus
+    bus.shutdown()
+
+
+def _sent(bus: can.BusABC, kind: str) -> list[can.Message]:
+    ids = {protocol.frame_id(kind, n) for n in NODES} if kind != "HOST_HEARTBEAT" else {
+        protocol.frame_id(kind)}
+    return [m for m in bus.sent if m.arbitration_id in ids]
+
+
+def _cycles(cycle: HostCycle, count: int, setpoints: dict[int, SetPoint] | None = None) -> None:
+    """Run whole cycles one period apart, each commanding the same set-points."""
+    def decide(now: float) -> bool:
+        cycle.command(setpoints or {})
+        return False
+
+    for _ in range(count):
+        cycle.once(decide)
+        cycle.clock.wait_until(cycle.clock.now() + CYCLE)
+
+
+def test_frames_in_are_decoded_and_reach_subscribers_until_cancelled(
+        bench: ModuleType, scripted: tuple[HostCycle, can.BusABC]) -> None:
+    cycle, bus = scripted
+    builder = FrameBuilder()  # one sender: its alive counters run on
+    seen: list[tuple[int, Feedback]] = []
+    frames: list[tuple[int, bool]] = []
+    subscription = cycle.subscribe_feedback(lambda node, fb: seen.append((node, fb)))
+    with cycle.subscribe_frames(lambda msg, tx: frames.append((msg.arbitration_id, tx))):
+        bus.inbox.extend(bench.feedback_frames(builder, 0.0, 12.5))
+        assert cycle.once(lambda now: True)  # done: received, nothing sent
+    assert [node for node, _ in seen] == list(NODES)
+    assert all(fb.position == pytest.approx(12.5, abs=1e-3) and fb.velocity == 10.0
+               for _, fb in seen)
+    assert cycle.clients[NODES[0]].feedback == seen[0][1]
+    assert frames == [(protocol.frame_id("FEEDBACK", n), False) for n in NODES]
+    assert bus.sent == []
+    subscription.cancel()
+    subscription.cancel()  # idempotent
+    bus.inbox.extend(bench.feedback_frames(builder, 0.002, 13.0))
+    cycle.once(lambda now: False)
+    assert len(seen) == len(NODES) and len(frames) == len(NODES)  # neither hook called again
+    assert cycle.clients[NODES[0]].feedback is not None
+    assert cycle.clients[NODES[0]].feedback.position == pytest.approx(13.0, abs=1e-3)
+
+
+def test_streamed_set_points_go_out_once_per_cycle(
+        scripted: tuple[HostCycle, can.BusABC]) -> None:
+    cycle, bus = scripted
+    cycle.policy = SendPolicy.STREAM
+    _cycles(cycle, 5, {n: SetPoint(1.0) for n in NODES})
+    sent = _sent(bus, "SETPOINT")
+    assert len(sent) == 5 * len(NODES)
+    assert [m.arbitration_id for m in sent[:3]] == [protocol.frame_id("SETPOINT", n)
+                                                     for n in NODES]
+
+
+def test_set_points_on_change_go_out_only_when_they_change(
+        scripted: tuple[HostCycle, can.BusABC]) -> None:
+    cycle, bus = scripted
+    _cycles(cycle, 5, {1: SetPoint(1.0)})
+    assert len(_sent(bus, "SETPOINT")) == 1
+    _cycles(cycle, 3, {1: SetPoint(2.0), 2: SetPoint(2.0)})
+    assert len(_sent(bus, "SETPOINT")) == 3
+    decoded = protocol.FrameChecker(protocol.frame_ids(NODES, ["HOST"])).check(
+        _sent(bus, "SETPOINT")[-1])
+    assert isinstance(decoded, protocol.Frame) and decoded.signals["position"] == 2.0
+    cycle.release([1])  # drive 1 took its own position: the same command goes out again
+    _cycles(cycle, 2, {1: SetPoint(2.0)})
+    assert len(_sent(bus, "SETPOINT")) == 4
+    cycle.stop_commanding()
+    _cycles(cycle, 2, {})
+    assert len(_sent(bus, "SETPOINT")) == 4
+
+
+def test_heartbeat_goes_out_at_the_dbc_period(scripted: tuple[HostCycle, can.BusABC]) -> None:
+    cycle, bus = scripted
+    heartbeat = period("HOST_HEARTBEAT")
+    _cycles(cycle, round(10 * heartbeat / CYCLE))
+    beats = _sent(bus, "HOST_HEARTBEAT")
+    assert len(beats) == 10
+    assert [b.timestamp for b in beats] == pytest.approx([k * heartbeat for k in range(10)])
+    checker = protocol.FrameChecker(protocol.frame_ids([None], ["HOST"]))
+    decoded = checker.check(beats[0])
+    assert isinstance(decoded, protocol.Frame) and decoded.signals["host_state"] == 3
+
+
+def test_rejected_frames_are_counted_and_not_acted_on(
+        bench: ModuleType, scripted: tuple[HostCycle, can.BusABC]) -> None:
+    cycle, bus = scripted
+    good, *_ = bench.feedback_frames(FrameBuilder(), 0.0, 5.0)
+    short = can.Message(arbitration_id=good.arbitration_id, data=good.data[:4],
+                        is_extended_id=False, timestamp=0.0)
+    again = can.Message(arbitration_id=good.arbitration_id, data=good.data,
+                        is_extended_id=False, timestamp=0.001)
+    seen: list[int] = []
+    cycle.subscribe_feedback(lambda node, fb: seen.append(node))
+    bus.inbox.extend([short, good, again])
+    cycle.once(lambda now: True)
+    assert [r.reason for r in cycle.rejections] == [RejectReason.BAD_DLC,
+                                                    RejectReason.REPEATED_COUNTER]
+    assert seen == [NODES[0]]  # the good frame only
+    assert all(c.feedback is None for c in cycle.clients.values() if c.node_id != NODES[0])
