@@ -27,6 +27,7 @@ from dbc.protocol import (
     PowerState,
     Rejection,
 )
+from dbc.timing import period
 from firmware_sim.parameters import ParameterTable
 from firmware_sim.plant import DriveJoint
 
@@ -116,8 +117,8 @@ class DriveFirmware:
         self._schedule = _Schedule()
         self._last_host_frame: float | None = None
         self._last_tick: float | None = None
-        self._status_period = protocol.cycle_time("STATUS", self.node_id) or 0.05
-        self._version_period = protocol.cycle_time("VERSION", self.node_id) or 1.0
+        self._status_period = period("STATUS", self.node_id)
+        self._version_period = period("VERSION", self.node_id)
 
     # -- timing -----------------------------------------------------------------------------
 

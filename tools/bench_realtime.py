@@ -41,11 +41,14 @@ from typing import IO, Any
 import numpy as np
 
 from armreg_embedded.log_tools import SessionLogFile, phases
+from armreg_embedded.phases.design import DesignRunner
+from armreg_embedded.phases.playback import PlaybackRunner
 from armreg_embedded.playback import PATH_TOLERANCE
 from armreg_embedded.report import table
 from armreg_embedded.subparsers.common import add_bus_arguments, open_session
 from armreg_embedded.subparsers.demo import DEMO_ROUTE
 from dbc import protocol
+from dbc.timing import period
 from firmware_sim.netns import inside, network_namespace
 from firmware_sim.parameters import default_values
 from firmware_sim.plant import DEFAULT_PLANT, load_plant
@@ -305,14 +308,15 @@ def host_main(argv: Sequence[str]) -> int:
     args = parser.parse_args(argv)
     played, count = 0.0, 0
     with open_session(args) as session:
-        session.select_route(args.route)
-        session.load_gains()
+        playback = PlaybackRunner(session)
+        playback.select(args.route)
+        DesignRunner(session).load_gains()
         while played < args.seconds:
             count += 1
             print(f"{MARK} start {count} {time.time():.3f}", flush=True)
             begin = time.monotonic()
             try:
-                session.playback(tolerance=args.tolerance)
+                playback.run(tolerance=args.tolerance)
             except RuntimeError as exc:  # the session's phase errors: stopped, in FAULT
                 print(f"{MARK} failed {count} {time.time():.3f} {exc}", flush=True)
                 session.reset(f"benchmark: reset after playback {count} failed")
@@ -453,7 +457,7 @@ def host_cycle(log: SessionLogFile, sent: SentFrames) -> dict[str, Any]:
     The set-points stream in every PLAYBACK phase; periods are taken within each phase.
     """
     node = protocol.drive_nodes()[0]
-    nominal = protocol.cycle_time("SETPOINT", node) or float("nan")
+    nominal = period("SETPOINT", node)
     setpoint = protocol.frame_id("SETPOINT", node)
     streams = [sent.stamps_of(setpoint, p.start, p.end)
                for p in phases(log) if p.state == "PLAYBACK"]
@@ -481,7 +485,7 @@ def heartbeat(sent: SentFrames, plant: Path) -> dict[str, Any]:
     gaps = np.diff(stamps)
     every = np.diff(sent.stamps)
     watchdog = default_values(load_plant(plant).joints[0])["watchdog_timeout"]
-    return {"heartbeats": int(stamps.size), "nominal_s": protocol.cycle_time("HOST_HEARTBEAT"),
+    return {"heartbeats": int(stamps.size), "nominal_s": period("HOST_HEARTBEAT"),
             "max_gap_s": float(gaps.max()) if gaps.size else float("nan"),
             "max_host_frame_gap_s": float(every.max()) if every.size else float("nan"),
             "watchdog_timeout_s": watchdog}
