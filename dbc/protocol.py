@@ -24,7 +24,7 @@ from typing import Any
 
 import can
 from cantools.database.can import Database, Message, Signal
-from crccheck.crc import Crc8SaeJ1850
+from cantools.database.conversion import BaseConversion
 
 from dbc.typechecking import NodeId, Seconds
 
@@ -166,27 +166,74 @@ class Rejection:
     timestamp: Seconds
 
 
+#: How a field's raw bits become its physical value, chosen once from the cantools conversion.
+_FLOAT, _IDENTITY, _LINEAR, _OTHER = range(4)
+_F32 = struct.Struct("<f")
+_U32 = struct.Struct("<I")
+
+
 @dataclass(frozen=True)
 class _Field:
-    """Where one signal sits in the frame, compiled from the DBC (little-endian layouts)."""
+    """Where one signal sits in the frame, compiled from the DBC (little-endian layouts).
+
+    ``kind``, ``scale`` and ``offset`` restate the signal's cantools conversion with the
+    same arithmetic (``(v - offset) / scale`` rounded; ``raw * scale + offset``), so a frame
+    costs no method calls into cantools; conversions without such a restatement
+    (integer scales, which cantools divides exactly) still call cantools.
+    """
 
     signal: Signal
     name: str
     start: int
     mask: int
     sign_bit: int  # 0 for unsigned integers and floats
+    kind: int
+    scale: float
+    offset: float
+
+    @staticmethod
+    def of(signal: Signal) -> _Field:
+        """Compile one signal."""
+        # A value-table signal decodes (decode_choices=False) through the numeric
+        # conversion its scale and offset make, which is what the factory gives.
+        numeric = BaseConversion.factory(scale=signal.scale, offset=signal.offset,
+                                         choices=None, is_float=signal.is_float)
+        name = type(numeric).__name__
+        if signal.is_float:
+            kind = _FLOAT
+        elif name == "IdentityConversion":
+            kind = _IDENTITY
+        elif name == "LinearConversion":
+            kind = _LINEAR
+        else:
+            kind = _OTHER
+        return _Field(signal, signal.name, signal.start, (1 << signal.length) - 1,
+                      (1 << (signal.length - 1)) if signal.is_signed and not signal.is_float
+                      else 0, kind, numeric.scale, numeric.offset)
 
     def raw(self, value: float) -> int:
-        if self.signal.is_float:
-            return int(struct.unpack("<I", struct.pack("<f", value))[0])
+        """Return the field's raw bits (unshifted) for a physical value."""
+        kind = self.kind
+        if kind == _LINEAR:
+            return round((value - self.offset) / self.scale) & self.mask
+        if kind == _IDENTITY:
+            return round(value) & self.mask
+        if kind == _FLOAT:
+            return int(_U32.unpack(_F32.pack(value))[0])
         return int(self.signal.conversion.numeric_scaled_to_raw(value)) & self.mask
 
     def value(self, payload: int) -> float:
+        """Return the field's physical value from the whole frame payload."""
         bits = (payload >> self.start) & self.mask
-        if self.signal.is_float:
-            return float(struct.unpack("<f", struct.pack("<I", bits))[0])
+        kind = self.kind
+        if kind == _FLOAT:
+            return float(_F32.unpack(_U32.pack(bits))[0])
         if bits & self.sign_bit:
             bits -= self.mask + 1
+        if kind == _LINEAR:
+            return bits * self.scale + self.offset
+        if kind == _IDENTITY:
+            return bits
         return self.signal.conversion.raw_to_scaled(bits, decode_choices=False)  # type: ignore[return-value]
 
 
@@ -199,10 +246,7 @@ class _Layout:
 
     def __init__(self, message: Message) -> None:
         self.length = message.length
-        self.fields = tuple(
-            _Field(s, s.name, s.start, (1 << s.length) - 1,
-                   (1 << (s.length - 1)) if s.is_signed and not s.is_float else 0)
-            for s in message.signals)
+        self.fields = tuple(_Field.of(s) for s in message.signals)
 
     @staticmethod
     def compiles(message: Message) -> bool:
@@ -210,7 +254,7 @@ class _Layout:
             s.byte_order == "little_endian" and (not s.is_float or s.length == 32)
             for s in message.signals)
 
-    def encode(self, values: dict[str, Any]) -> bytearray:
+    def encode(self, values: Mapping[str, Any]) -> bytearray:
         payload = 0
         for f in self.fields:
             payload |= f.raw(values[f.name]) << f.start
@@ -232,6 +276,17 @@ class _MessageInfo:
     ranges: dict[str, tuple[float, float]]
     has_counter: bool
     crc_byte: int | None
+    # Precomputed for the per-frame paths, so a frame allocates no dicts or sets to check.
+    #: (name, lo, hi) of every signal the caller gives (all but counter and crc), DBC order.
+    build_ranges: tuple[tuple[str, float, float], ...]
+    #: The layout fields of those signals, and the counter's: None if the message is not
+    #: compiled or its counter is not a plain unsigned integer.
+    build_fields: tuple[_Field, ...] | None
+    counter_field: _Field | None
+    #: CRC register after the two ID bytes, and the data bytes the CRC covers, in order.
+    crc_seed: int
+    crc_positions: tuple[int, ...]
+    choice_items: tuple[tuple[str, frozenset[int]], ...]
 
 
 def frame_bits(dlc: int, extended: bool = False) -> int:
@@ -322,19 +377,35 @@ def _catalogue() -> tuple[dict[tuple[str, NodeId | None], _MessageInfo], dict[in
         crc = names.get("crc")
         if crc is not None and (crc.start % 8 or crc.length != 8):
             raise ProtocolError(f"{message.name}.crc must be one whole byte")
+        layout = _Layout(message) if _Layout.compiles(message) else None
+        # Only enumerations are closed sets; an unknown parameter id is answered by the
+        # drive with UNKNOWN_PARAMETER, not dropped as a bad frame.
+        choices = {s.name: frozenset(int(v) for v in s.choices) for s in message.signals
+                   if s.choices and s.name in _VALUE_TABLES}
+        ranges = {s.name: _signal_range(s) for s in message.signals}
+        crc_byte = None if crc is None else crc.start // 8
+        by_name = {f.name: f for f in layout.fields} if layout is not None else {}
+        counter_field = by_name.get("counter")
+        plain_counter = counter_field is None or (
+            counter_field.kind == _IDENTITY and not counter_field.sign_bit)
         info = _MessageInfo(
             kind=kind,
             node_id=node,
             message=message,
-            layout=_Layout(message) if _Layout.compiles(message) else None,
-            # Only enumerations are closed sets; an unknown parameter id is answered by the
-            # drive with UNKNOWN_PARAMETER, not dropped as a bad frame.
-            choices={s.name: frozenset(int(v) for v in s.choices) for s in message.signals
-                     if s.choices and s.name in _VALUE_TABLES},
+            layout=layout,
+            choices=choices,
             float_signals=tuple(s.name for s in message.signals if s.is_float),
-            ranges={s.name: _signal_range(s) for s in message.signals},
+            ranges=ranges,
             has_counter="counter" in names,
-            crc_byte=None if crc is None else crc.start // 8,
+            crc_byte=crc_byte,
+            build_ranges=tuple((n, lo, hi) for n, (lo, hi) in ranges.items()
+                               if n not in ("counter", "crc")),
+            build_fields=tuple(f for f in layout.fields if f.name not in ("counter", "crc"))
+            if layout is not None and plain_counter else None,
+            counter_field=counter_field,
+            crc_seed=_crc_update(_CRC_INIT, message.frame_id.to_bytes(2, "little")),
+            crc_positions=tuple(i for i in range(message.length) if i != crc_byte),
+            choice_items=tuple(choices.items()),
         )
         by_kind[(kind, node)] = info
         by_id[message.frame_id] = info
@@ -413,10 +484,44 @@ def _info(kind: str, node_id: NodeId | None) -> _MessageInfo:
         raise ProtocolError(f"the DBC has no {kind} message for {where}") from None
 
 
+def _crc_table(poly: int) -> tuple[int, ...]:
+    """Return the 256-entry table of an MSB-first CRC-8 with the given polynomial."""
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ poly) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+#: CRC-8 SAE J1850: polynomial 0x1D, initial value 0xFF, no reflection, final XOR 0xFF
+#: (tests check the table against crccheck's Crc8SaeJ1850, the reference).
+_CRC_POLY, _CRC_INIT, _CRC_XOROUT = 0x1D, 0xFF, 0xFF
+_CRC_TABLE = _crc_table(_CRC_POLY)
+
+
+def _crc_update(crc: int, data: Iterable[int]) -> int:
+    """Return the CRC register after feeding it some bytes (no final XOR)."""
+    table = _CRC_TABLE
+    for byte in data:
+        crc = table[crc ^ byte]
+    return crc
+
+
 def _crc(arbitration_id: int, data: bytes | bytearray, crc_byte: int) -> int:
+    """Return the CRC-8 SAE J1850 over the ID (2 bytes, little-endian) and the other bytes."""
     protected = arbitration_id.to_bytes(2, "little") + bytes(data[:crc_byte]) + bytes(
         data[crc_byte + 1:])
-    return int(Crc8SaeJ1850.calc(protected))
+    return _crc_update(_CRC_INIT, protected) ^ _CRC_XOROUT
+
+
+def _frame_crc(info: _MessageInfo, data: bytes | bytearray) -> int:
+    """Return the CRC of a frame of a known message (the ID's part precomputed)."""
+    crc, table = info.crc_seed, _CRC_TABLE
+    for i in info.crc_positions:
+        crc = table[crc ^ data[i]]
+    return crc ^ _CRC_XOROUT
 
 
 class FrameBuilder:
@@ -451,6 +556,32 @@ class FrameBuilder:
         """
         info = _info(kind, node_id)
         message = info.message
+        fields = info.build_fields
+        if fields is None or len(signals) != len(info.build_ranges):
+            return self._build_general(info, timestamp, signals)
+        for name, lo, hi in info.build_ranges:
+            value = signals.get(name)
+            if value is None or not lo <= value <= hi:  # also refuses NaN
+                _check_values(info, dict(signals))  # raises, with the message it always gave
+        payload = 0
+        for f in fields:
+            payload |= f.raw(signals[f.name]) << f.start
+        fid = message.frame_id
+        counter_field = info.counter_field
+        if counter_field is not None:
+            counter = (self._counters.get(fid, -1) + 1) % 16
+            self._counters[fid] = counter
+            payload |= (counter & counter_field.mask) << counter_field.start
+        data = bytearray(payload.to_bytes(message.length, "little"))
+        if info.crc_byte is not None:
+            data[info.crc_byte] = _frame_crc(info, data)
+        return can.Message(arbitration_id=fid, data=data, is_extended_id=False,
+                           timestamp=timestamp)
+
+    def _build_general(self, info: _MessageInfo, timestamp: Seconds,
+                       signals: Mapping[str, float]) -> can.Message:
+        """Build through cantools (messages the layout does not compile) or report misuse."""
+        message = info.message
         values: dict[str, Any] = dict(signals)
         _check_values(info, values)
         if info.has_counter:
@@ -459,13 +590,13 @@ class FrameBuilder:
         if info.crc_byte is not None:
             values["crc"] = 0
         # Ranges and names are checked above from the DBC; cantools' own strict check is the
-        # same check at four times the cost, and this runs for every set-point.
+        # same check at four times the cost.
         data = (info.layout.encode(values) if info.layout is not None
                 else bytearray(message.encode(values, strict=False)))
         if info.has_counter:
             self._counters[message.frame_id] = values["counter"]
         if info.crc_byte is not None:
-            data[info.crc_byte] = _crc(message.frame_id, data, info.crc_byte)
+            data[info.crc_byte] = _frame_crc(info, data)
         return can.Message(arbitration_id=message.frame_id, data=data, is_extended_id=False,
                            timestamp=timestamp)
 
@@ -502,6 +633,7 @@ class FrameChecker:
 
     def __init__(self, listen_ids: Iterable[int]) -> None:
         self._listen = frozenset(listen_ids)
+        self._by_id = _catalogue()[1]
         self._last_counter: dict[int, int] = {}
         self.rejected = 0
         self.last_reject = RejectReason.NONE
@@ -524,16 +656,26 @@ class FrameChecker:
         fid = msg.arbitration_id
         if not msg.is_error_frame and (msg.is_extended_id or fid not in self._listen):
             return None  # another device's traffic on a shared bus
-        info = _catalogue()[1].get(fid)
-        rejection = self._problem(msg, info)
-        if rejection is not None:
-            return self._reject(msg, *rejection)
-        assert info is not None
-        if info.layout is not None:
-            signals = info.layout.decode(msg.data)
+        info = self._by_id.get(fid)
+        if info is None or msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
+            return self._reject(msg, *self._bad_type(msg))
+        data = msg.data
+        length = info.message.length
+        if msg.dlc != length or len(data) != length:
+            return self._reject(msg, RejectReason.BAD_DLC, f"DLC {msg.dlc}, expected {length}")
+        crc_byte = info.crc_byte
+        if crc_byte is not None:
+            crc = _frame_crc(info, data)
+            if data[crc_byte] != crc:
+                return self._reject(msg, RejectReason.BAD_CRC,
+                                    f"CRC 0x{data[crc_byte]:02X}, computed 0x{crc:02X}")
+        layout = info.layout
+        if layout is not None:
+            payload = int.from_bytes(data, "little")
+            signals = {f.name: f.value(payload) for f in layout.fields}
         else:
             try:
-                decoded = info.message.decode(bytes(msg.data), decode_choices=False)
+                decoded = info.message.decode(bytes(data), decode_choices=False)
             except Exception as exc:  # a hostile payload must never escape as an error
                 return self._reject(msg, RejectReason.UNDECODABLE, str(exc))
             if not isinstance(decoded, dict):
@@ -542,7 +684,7 @@ class FrameChecker:
         for name in info.float_signals:
             if not math.isfinite(signals[name]):
                 return self._reject(msg, RejectReason.NOT_FINITE, f"{name} is {signals[name]}")
-        for name, allowed in info.choices.items():
+        for name, allowed in info.choice_items:
             if int(signals[name]) not in allowed:
                 return self._reject(msg, RejectReason.UNKNOWN_CHOICE,
                                     f"{name} = {int(signals[name])} is not in the value table")
@@ -560,21 +702,12 @@ class FrameChecker:
             self._last_counter[fid] = counter
         return Frame(info.kind, info.node_id, signals, float(msg.timestamp))
 
-    def _problem(self, msg: can.Message,
-                 info: _MessageInfo | None) -> tuple[RejectReason, str] | None:
+    @staticmethod
+    def _bad_type(msg: can.Message) -> tuple[RejectReason, str]:
+        """Why a frame of a wrong type or an unknown ID is refused (the type comes first)."""
         if msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
             return RejectReason.BAD_FRAME_TYPE, "error, remote or FD frame"
-        if info is None:
-            return RejectReason.UNKNOWN_ID, f"ID 0x{msg.arbitration_id:03X} is not in the DBC"
-        expected = info.message.length
-        if msg.dlc != expected or len(msg.data) != expected:
-            return RejectReason.BAD_DLC, f"DLC {msg.dlc}, expected {expected}"
-        if info.crc_byte is not None:
-            crc = _crc(msg.arbitration_id, msg.data, info.crc_byte)
-            if msg.data[info.crc_byte] != crc:
-                return RejectReason.BAD_CRC, (
-                    f"CRC 0x{msg.data[info.crc_byte]:02X}, computed 0x{crc:02X}")
-        return None
+        return RejectReason.UNKNOWN_ID, f"ID 0x{msg.arbitration_id:03X} is not in the DBC"
 
     def _reject(self, msg: can.Message, reason: RejectReason, detail: str) -> Rejection:
         self.rejected += 1

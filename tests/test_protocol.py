@@ -176,3 +176,62 @@ def test_compiled_layout_equals_cantools(name: str) -> None:
         reference = message.encode(values, strict=False)
         assert bytes(layout.encode(values)) == reference
         assert layout.decode(reference) == message.decode(reference, decode_choices=False)
+
+
+def test_crc_table_equals_crccheck() -> None:
+    from crccheck.crc import Crc8SaeJ1850
+    rng = random.Random(8)
+    assert protocol._crc_update(0xFF, b"123456789") ^ 0xFF == 0x4B  # the catalogue's check
+    for length in range(12):
+        for _ in range(40):
+            data = bytes(rng.getrandbits(8) for _ in range(length))
+            assert protocol._crc_update(0xFF, data) ^ 0xFF == Crc8SaeJ1850.calc(data), data
+    for name in ("DRIVE2_SETPOINT", "DRIVE3_COMMAND", "HOST_HEARTBEAT"):
+        message = protocol.database().get_message_by_name(name)
+        info = protocol._catalogue()[1][message.frame_id]
+        assert info.crc_byte is not None
+        for _ in range(40):
+            data = bytearray(rng.getrandbits(8) for _ in range(8))
+            protected = (message.frame_id.to_bytes(2, "little") + bytes(data[:info.crc_byte])
+                         + bytes(data[info.crc_byte + 1:]))
+            assert protocol._frame_crc(info, data) == Crc8SaeJ1850.calc(protected)
+            assert protocol._crc(message.frame_id, data, info.crc_byte) == Crc8SaeJ1850.calc(
+                protected)
+
+
+@pytest.mark.parametrize("name", [m.name for m in protocol.database().messages])
+def test_fast_build_equals_cantools_with_the_counter_and_crc(name: str) -> None:
+    from crccheck.crc import Crc8SaeJ1850
+    message = protocol.database().get_message_by_name(name)
+    kind, node = _kind_node(name)
+    builder = FrameBuilder()
+    rng = random.Random(name + "build")
+    signal_names = {s.name for s in message.signals}
+    for i in range(20):
+        values = _random_values(name, rng)
+        built = builder.build(kind, node, **values)
+        full: dict[str, float] = dict(values)
+        if "counter" in signal_names:
+            full["counter"] = i % 16
+        if "crc" in signal_names:
+            full["crc"] = 0
+        reference = bytearray(message.encode(full, strict=False))
+        if "crc" in signal_names:
+            at = message.get_signal_by_name("crc").start // 8
+            reference[at] = Crc8SaeJ1850.calc(message.frame_id.to_bytes(2, "little")
+                                              + bytes(reference[:at]) + bytes(reference[at + 1:]))
+        assert bytes(built.data) == bytes(reference), (i, values)
+
+
+def test_build_refusals_name_the_problem_as_before() -> None:
+    builder = FrameBuilder()
+    with pytest.raises(ProtocolError, match=r"missing \['voltage'\], unknown \['volts'\]"):
+        builder.build("SETPOINT", 1, position=0.0, velocity=0.0, volts=0.0)
+    with pytest.raises(ProtocolError, match=r"missing \['voltage'\], unknown \[\]"):
+        builder.build("SETPOINT", 1, position=0.0, velocity=0.0)
+    with pytest.raises(ProtocolError, match="velocity = nan"):
+        builder.build("SETPOINT", 1, position=0.0, velocity=math.nan, voltage=0.0)
+    # A refused frame does not use up a counter value.
+    first = builder.build("SETPOINT", 1, position=0.0, velocity=0.0, voltage=0.0)
+    assert int(protocol.database().decode_message(first.arbitration_id,
+                                                  first.data)["counter"]) == 0

@@ -96,7 +96,7 @@ def _cantools(kind: str) -> tuple[Callable[[int], None], Callable[[int], None]]:
             msg = sample[i % 16]
             if crc_byte is not None and msg.data[crc_byte] != crc(msg.data):
                 raise AssertionError("bad CRC")
-            db.decode_message(fid, msg.data, decode_choices=False)
+            db.decode_message(fid, bytes(msg.data), decode_choices=False)
 
     return build, check
 
