@@ -8,15 +8,17 @@ from __future__ import annotations
 
 import datetime
 import json
+import math
 import socket
 from pathlib import Path
 from typing import Any
 
 import can
+import orjson
 
 from armreg_embedded import __version__
 from dbc import protocol
-from dbc.mcap_log import McapLog
+from dbc.mcap_log import McapLog, finite
 
 _NUMBER = {"type": "number"}
 _INTEGER = {"type": "integer"}
@@ -104,6 +106,20 @@ PLAYBACK_REPORT = _object(
                 "samples": _INTEGER})}})
 
 
+_DIRECTION = ("rx", "tx")
+
+
+def _frame_json(fields: tuple[float, int, bool, bool, bool, int, bytes, bool]) -> bytes:
+    """Return the ``armreg.CanFrame`` JSON of a frame's fields (run on the writer thread).
+
+    The time stamp was checked finite by the caller (orjson would write a NaN as null).
+    """
+    timestamp, arbitration_id, extended, remote, error, dlc, data, tx = fields
+    return orjson.dumps({"timestamp": timestamp, "id": arbitration_id, "extended": extended,
+                         "remote": remote, "error": error, "dlc": dlc, "data": list(data),
+                         "direction": _DIRECTION[tx]})
+
+
 class SessionLog:
     """One supervisor session written to ``<log_dir>/<session id>.mcap``.
 
@@ -128,6 +144,10 @@ class SessionLog:
             "time_origin_ns": str(self.mcap.time_origin_ns),
         })
         self.mcap.attachment("armreg.dbc", "text/x-dbc", protocol.dbc_text().encode("utf-8"))
+        # The hot path skips the topic lookup: channel ids of /can/rx and /can/tx, registered
+        # by their first frame (a log holds only the channels it has messages on).
+        self._frame_channels: list[int | None] = [None, None]
+        self._write_deferred = self.mcap.write_deferred
 
     @property
     def path(self) -> Path:
@@ -135,12 +155,57 @@ class SessionLog:
         return self.mcap.path
 
     def frame(self, msg: can.Message, tx: bool, now: float) -> None:
-        """Log a raw CAN frame (log time: now; publish time: the frame's time stamp)."""
-        self.mcap.write("/can/tx" if tx else "/can/rx", CAN_FRAME, now, {
-            "timestamp": msg.timestamp, "id": msg.arbitration_id, "extended": msg.is_extended_id,
-            "remote": msg.is_remote_frame, "error": msg.is_error_frame, "dlc": msg.dlc,
-            "data": list(msg.data), "direction": "tx" if tx else "rx",
-        }, publish_seconds=msg.timestamp)
+        """Log a raw CAN frame (log time: now; publish time: the frame's time stamp).
+
+        Only the frame's fields are copied here (a tuple); its JSON is made on the writer
+        thread.
+
+        Raises
+        ------
+        ValueError
+            If the frame's time stamp is not finite (it could not be written as JSON).
+        """
+        timestamp = msg.timestamp
+        if not math.isfinite(timestamp):
+            finite(timestamp)
+        channel = self._frame_channels[1 if tx else 0] or self._frame_channel(tx)
+        self._write_deferred(channel, now, timestamp, _frame_json,
+                             (timestamp, msg.arbitration_id, bool(msg.is_extended_id),
+                              bool(msg.is_remote_frame), bool(msg.is_error_frame), msg.dlc,
+                              bytes(msg.data), bool(tx)))
+
+    def frame_fields(self, tx: bool, now: float, timestamp: float, arbitration_id: int,
+                     extended: bool, remote: bool, error: bool, dlc: int, data: bytes) -> None:
+        """Log a raw CAN frame given by its fields (:meth:`frame` without a ``can.Message``).
+
+        Parameters
+        ----------
+        tx : bool
+            Sent by the host (``/can/tx``), else received (``/can/rx``).
+        now : float
+            Log time, s on the session clock.
+        timestamp : float
+            The frame's time stamp, s on the session clock (the publish time).
+        arbitration_id, extended, remote, error, dlc : int, bool, bool, bool, int
+            The frame's ID and flags and its data length code.
+        data : bytes
+            The payload (immutable: it is encoded later, on the writer thread).
+
+        Raises
+        ------
+        ValueError
+            If the time stamp is not finite (it could not be written as JSON).
+        """
+        channel = self._frame_channels[1 if tx else 0] or self._frame_channel(tx)
+        self._write_deferred(channel, now, finite(timestamp),
+                             _frame_json, (timestamp, arbitration_id, bool(extended),
+                                           bool(remote), bool(error), dlc, bytes(data),
+                                           bool(tx)))
+
+    def _frame_channel(self, tx: bool) -> int:
+        channel = self.mcap.channel("/can/tx" if tx else "/can/rx", CAN_FRAME)
+        self._frame_channels[1 if tx else 0] = channel
+        return channel
 
     def state_change(self, now: float, source: str, dest: str, trigger: str,
                      reason: str) -> None:

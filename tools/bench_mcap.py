@@ -14,8 +14,12 @@ STATUS frames received. Two runs:
 Only the calls the session makes today are used (``SessionLog.frame``, ``joint_state``), so
 the script runs unchanged on an older commit for a before/after comparison.
 
+``--compression zstd:1,zstd:3,lz4,none`` repeats the virtual-time run for each chunk
+compression (speed and file size; needs the log of this commit). A control loop without any
+logging is timed too: its wake-up lateness is what the machine's load alone costs.
+
 Usage: ``python tools/bench_mcap.py [--sim-seconds S] [--realtime-seconds S] [--repeat N]
-[--json FILE]``.
+[--compression LIST] [--json FILE]``.
 """
 
 from __future__ import annotations
@@ -105,6 +109,20 @@ def virtual_time(sim_seconds: float, cycles: list[Any]) -> dict[str, float]:
             "mb_per_sim_minute": size / 1e6 * 60.0 / sim_seconds}
 
 
+def idle_loop(wall_seconds: float) -> dict[str, float]:
+    """Run the 2 ms cycle without logging; return how late its wake-ups were, µs."""
+    late = []
+    start = time.perf_counter()
+    for k in range(round(wall_seconds / CYCLE)):
+        deadline = start + k * CYCLE
+        while (now := time.perf_counter()) < deadline:
+            time.sleep(max(0.0, deadline - now - 2e-4))
+        late.append(now - deadline)
+    late.sort()
+    return {"wakeup_late_p99_us": 1e6 * late[int(0.99 * len(late))],
+            "wakeup_late_max_us": 1e6 * late[-1]}
+
+
 def real_time(wall_seconds: float, cycles: list[Any]) -> dict[str, float]:
     """Log at the real rate for ``wall_seconds``; return per-call and per-cycle blocking."""
     calls: list[float] = []
@@ -163,16 +181,39 @@ def main() -> None:
     parser.add_argument("--realtime-seconds", type=float, default=5.0,
                         help="wall seconds per real-time run (default 5; 0 skips it)")
     parser.add_argument("--repeat", type=int, default=3, help="runs; medians are reported")
+    parser.add_argument("--compression", default="",
+                        help="comma-separated chunk compressions to compare (zstd:LEVEL, lz4, "
+                             "none)")
     parser.add_argument("--json", type=Path, help="also write the figures to this file")
     args = parser.parse_args()
     cycles = _prepare()
+    compressions = {}
+    for choice in filter(None, args.compression.split(",")):
+        from dbc import mcap_log
+        name, _, level = choice.partition(":")
+        mcap_log.COMPRESSION = name  # type: ignore[attr-defined, unused-ignore]
+        mcap_log.ZSTD_LEVEL = int(level or 3)  # type: ignore[attr-defined, unused-ignore]
+        runs = [virtual_time(args.sim_seconds, cycles) for _ in range(args.repeat)]
+        compressions[choice] = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
+        c = compressions[choice]
+        print(f"{choice:8} caller {c['caller_us_per_msg']:6.2f} us/msg  total "
+              f"{c['total_us_per_msg']:6.2f} us/msg  {c['mb_per_sim_minute']:6.2f} MB/sim min")
+    if compressions:
+        if args.json is not None:
+            args.json.write_text(json.dumps({"compression": compressions}, indent=2) + "\n",
+                                 encoding="utf-8")
+        return
     runs_v = [virtual_time(args.sim_seconds, cycles) for _ in range(args.repeat)]
     runs_r = ([real_time(args.realtime_seconds, cycles) for _ in range(args.repeat)]
+              if args.realtime_seconds > 0 else [])
+    runs_i = ([idle_loop(args.realtime_seconds) for _ in range(args.repeat)]
               if args.realtime_seconds > 0 else [])
     result: dict[str, Any] = {
         "virtual_time": {k: statistics.median(r[k] for r in runs_v) for k in runs_v[0]},
         "real_time": ({k: statistics.median(r[k] for r in runs_r) for k in runs_r[0]}
                       if runs_r else {}),
+        "idle_loop": ({k: statistics.median(r[k] for r in runs_i) for k in runs_i[0]}
+                      if runs_i else {}),
         "repeat": args.repeat}
     v = result["virtual_time"]
     print(f"virtual time, {v['messages']:.0f} messages ({args.sim_seconds:g} s simulated), "
@@ -190,6 +231,9 @@ def main() -> None:
               f"  max {r['cycle_max_us']:9.1f} us")
         print(f"  cycle wake-up late  p99 {r['wakeup_late_p99_us']:8.1f} us"
               f"  max {r['wakeup_late_max_us']:9.1f} us")
+        i = result["idle_loop"]
+        print(f"  the same loop without logging: wake-up late p99 "
+              f"{i['wakeup_late_p99_us']:8.1f} us  max {i['wakeup_late_max_us']:9.1f} us")
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
 

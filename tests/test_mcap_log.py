@@ -1,0 +1,214 @@
+"""The MCAP writer thread: order, read-back, close, failures, back-pressure, a killed writer."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from armreg_embedded.salvage import salvage
+from armreg_embedded.session_log import SessionLog
+from dbc.mcap_log import LogWriteError, McapLog, encode_json
+
+SCHEMA = {"title": "test.Count", "type": "object"}
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _read(path: Path) -> list[tuple[str, int, int, Any]]:
+    with open(path, "rb") as stream:
+        reader = make_reader(stream, validate_crcs=True)
+        return [(channel.topic, message.log_time, message.publish_time, json.loads(message.data))
+                for _, channel, message in reader.iter_messages(log_time_order=False)]
+
+
+def test_every_message_lands_in_call_order_and_reads_back(tmp_path: Path) -> None:
+    log = SessionLog(tmp_path, "test")
+    origin = log.mcap.time_origin_ns
+    expected: list[tuple[str, int, int, Any]] = []
+    rng = np.random.default_rng(3)
+    for k in range(3000):
+        now = 0.002 * k
+        data = bytes(rng.integers(0, 256, 8).tolist())
+        msg = can.Message(arbitration_id=0x181 + k % 3, data=data, is_extended_id=False,
+                          timestamp=now - 1e-4)
+        log.frame(msg, k % 2 == 0, now)
+        topic = "/can/tx" if k % 2 == 0 else "/can/rx"
+        expected.append((topic, origin + round(now * 1e9), origin + round((now - 1e-4) * 1e9), {
+            "timestamp": now - 1e-4, "id": 0x181 + k % 3, "extended": False, "remote": False,
+            "error": False, "dlc": 8, "data": list(data), "direction": topic[-2:]}))
+        state = {"node_id": 1 + k % 3, "position_deg": 0.1 * k, "setpoint_deg": None,
+                 "error_deg": None, "velocity_dps": -1.5, "voltage": 2.0, "saturated": False,
+                 "power_state": "ENABLED", "mode": None}
+        log.joint_state(now, state)
+        expected.append((f"/joint/{state['node_id']}/state", origin + round(now * 1e9),
+                         origin + round(now * 1e9), state))
+        if k % 500 == 0:
+            log.line(now, "info", f"line {k}")
+            stamp = origin + round(now * 1e9)
+            expected.append(("/log", stamp, stamp, {
+                "timestamp": {"sec": stamp // 1_000_000_000, "nsec": stamp % 1_000_000_000},
+                "level": 2, "message": f"line {k}", "name": "armreg", "file": "", "line": 0}))
+            log.metadata(f"meta{k}", {"k": str(k)})
+    path = log.close()
+    assert not path.with_name(path.name + ".active").exists()
+    assert _read(path) == expected
+    with open(path, "rb") as stream:
+        reader = make_reader(stream, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None and summary.statistics is not None
+        assert summary.statistics.message_count == len(expected)
+        assert len(summary.chunk_indexes) >= 1
+        ordered = [m.log_time for _, _, m in reader.iter_messages(log_time_order=True)]
+        assert ordered == sorted(e[1] for e in expected)
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert metadata["meta2500"] == {"k": "2500"} and "armreg" in metadata
+        assert [a.name for a in reader.iter_attachments()] == ["armreg.dbc"]
+
+
+def test_many_small_chunks_are_indexed_for_a_topic_query(tmp_path: Path) -> None:
+    with McapLog(tmp_path / "x.mcap", time_origin_ns=0, chunk_size=2048) as log:
+        for i in range(5000):
+            log.write(f"/t{i % 4}", SCHEMA, i * 1e-3, {"i": i})
+    with open(tmp_path / "x.mcap", "rb") as stream:
+        reader = make_reader(stream, validate_crcs=True)
+        summary = reader.get_summary()
+        assert summary is not None and len(summary.chunk_indexes) > 20
+        for index in summary.chunk_indexes:
+            assert index.message_index_offsets  # every chunk has its message indexes
+        t2 = [json.loads(m.data)["i"] for _, _, m in reader.iter_messages(topics=["/t2"])]
+    assert t2 == list(range(2, 5000, 4))
+
+
+def test_close_is_idempotent_and_later_writes_are_refused(tmp_path: Path) -> None:
+    log = McapLog(tmp_path / "x.mcap")
+    log.write("/t", SCHEMA, 0.0, {"i": 1})
+    assert log.close() == tmp_path / "x.mcap"
+    assert log.close() == tmp_path / "x.mcap"
+    assert [p.name for p in tmp_path.iterdir()] == ["x.mcap"]
+    with pytest.raises(LogWriteError, match="closed"):
+        log.write("/t", SCHEMA, 1.0, {"i": 2})
+    assert [m[3] for m in _read(tmp_path / "x.mcap")] == [{"i": 1}]
+
+
+def test_a_full_disk_surfaces_on_the_next_write_and_on_close(tmp_path: Path) -> None:
+    active = tmp_path / "x.mcap.active"
+    active.symlink_to("/dev/full")  # every write the writer thread makes fails with ENOSPC
+    log = McapLog(tmp_path / "x.mcap", chunk_size=1024)
+    deadline = time.monotonic() + 30.0
+    with pytest.raises(LogWriteError, match="No space left on device"):
+        while time.monotonic() < deadline:
+            log.write("/t", SCHEMA, 0.0, {"i": 1, "padding": "x" * 200})
+            time.sleep(0.001)
+    for _ in range(2):
+        with pytest.raises(LogWriteError, match=r"x\.mcap\.active could not be written"):
+            log.close()
+    assert not (tmp_path / "x.mcap").exists()
+
+
+def test_non_finite_numbers_are_refused_at_the_call(tmp_path: Path) -> None:
+    log = SessionLog(tmp_path, "test")
+    with pytest.raises(ValueError, match="not JSON compliant"):
+        log.record("/r", {"title": "test.R"}, 0.0, {"x": [1.0, math.nan]})
+    with pytest.raises(ValueError, match="not JSON compliant"):
+        log.joint_state(0.0, {"node_id": 1, "position_deg": math.inf})
+    with pytest.raises(ValueError, match="not JSON compliant"):
+        log.frame(can.Message(arbitration_id=1, data=b"", timestamp=math.nan), True, 0.0)
+    log.record("/r", {"title": "test.R"}, 1.0, {"x": None, "y": "null"})
+    path = log.close()
+    assert [m[3] for m in _read(path)] == [{"x": None, "y": "null"}]
+
+
+def test_encode_json_reads_back_like_json() -> None:
+    message = {"a": 1.5e-05, "b": [1, 2, 3], "c": {"d": None, "e": "é"}, 4: True,
+               "f": np.float64(0.25), "g": 2**70}
+    assert json.loads(encode_json(message)) == json.loads(json.dumps(message))
+
+
+def test_a_writer_that_falls_behind_holds_up_the_caller_but_loses_nothing(
+        tmp_path: Path) -> None:
+    log = McapLog(tmp_path / "x.mcap", time_origin_ns=0, queue_limit=4)
+    payloads = [{"i": i, "text": "y" * 500} for i in range(20000)]
+    for i, payload in enumerate(payloads):
+        log.write("/t", SCHEMA, i * 1e-3, payload)
+    log.close()
+    assert log.stalls > 0 and log.stalled_s > 0.0
+    assert [m[3] for m in _read(tmp_path / "x.mcap")] == payloads
+
+
+def test_several_threads_write_one_log(tmp_path: Path) -> None:
+    log = McapLog(tmp_path / "x.mcap", time_origin_ns=0)
+
+    def produce(n: int) -> None:
+        for i in range(2000):
+            log.write(f"/thread{n}", SCHEMA, i * 1e-3, {"i": i})
+
+    threads = [threading.Thread(target=produce, args=(n,)) for n in range(3)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    log.close()
+    messages = _read(tmp_path / "x.mcap")
+    for n in range(3):
+        assert [m[3]["i"] for m in messages if m[0] == f"/thread{n}"] == list(range(2000))
+
+
+KILLED_WRITER = """
+import sys, time
+from pathlib import Path
+from dbc.mcap_log import McapLog
+
+log = McapLog(Path(sys.argv[1]), time_origin_ns=0)
+schema = {"title": "test.Count", "type": "object"}
+printed = time.monotonic()
+i = 0
+while True:
+    log.write("/count", schema, i * 1e-3, {"i": i, "padding": "z" * 100})
+    i += 1
+    if i % 20 == 0:
+        time.sleep(0.001)  # a control loop's pause (and a salvage of a few MB, not of GBs)
+    if time.monotonic() - printed >= 0.05:
+        printed = time.monotonic()
+        print(f"written {i}", flush=True)
+"""
+
+#: What a kill may cost, s of wall time: the flush interval plus the last flush and scheduling.
+MAY_LOSE = 1.0 + 0.2
+
+
+def test_a_killed_writer_leaves_a_salvageable_prefix(tmp_path: Path) -> None:
+    script = tmp_path / "writer.py"
+    script.write_text(KILLED_WRITER, encoding="utf-8")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    process = subprocess.Popen([sys.executable, str(script), str(tmp_path / "c.mcap")],
+                               stdout=subprocess.PIPE, text=True, env=env)
+    lines: list[tuple[float, int]] = []
+
+    def read() -> None:
+        assert process.stdout is not None
+        for line in process.stdout:
+            lines.append((time.monotonic(), int(line.split()[1])))
+
+    threading.Thread(target=read, daemon=True).start()
+    with pytest.raises(subprocess.TimeoutExpired):
+        process.wait(3.0)  # it writes until it is killed
+    killed = time.monotonic()
+    os.kill(process.pid, signal.SIGKILL)
+    assert process.wait(10.0) == -signal.SIGKILL
+    safe = max(n for t, n in lines if t <= killed - MAY_LOSE)
+    salvaged = salvage(tmp_path / "c.mcap.active")
+    counts = [m[3]["i"] for m in _read(salvaged)]
+    assert counts == list(range(len(counts)))  # in order, no gap
+    assert len(counts) >= safe
