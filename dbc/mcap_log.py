@@ -53,8 +53,9 @@ ACTIVE_SUFFIX = ".active"
 #: Longest wall-clock interval between flushes, s: a crash loses at most this much (plus what
 #: waits in the queue, normally under one POLL_INTERVAL).
 FLUSH_INTERVAL = 1.0
-#: How often an idle writer thread looks at the queue and the flush clock, s.
-POLL_INTERVAL = 0.01
+#: How often an idle writer thread looks at the queue and the flush clock, s. Short, because
+#: what it finds it encodes holding the GIL: a real-time caller waking meanwhile waits for it.
+POLL_INTERVAL = 0.005
 #: Items the queue holds before a producer has to wait: about 20 s of a session's traffic at
 #: the real rate (~4.6 k messages/s), a few MB of tuples.
 QUEUE_LIMIT = 100_000
