@@ -120,6 +120,17 @@ def _frame_json(fields: tuple[float, int, bool, bool, bool, int, bytes, bool]) -
                          "direction": _DIRECTION[tx]})
 
 
+def _joint_json(fields: tuple[int, float, float | None, float, float, bool, str | None,
+                              str | None]) -> bytes:
+    """Return the ``armreg.JointState`` JSON of a joint's fields (run on the writer thread)."""
+    node_id, position, setpoint, velocity, voltage, saturated, power_state, mode = fields
+    return orjson.dumps({
+        "node_id": node_id, "position_deg": position, "setpoint_deg": setpoint,
+        "error_deg": None if setpoint is None else setpoint - position,
+        "velocity_dps": velocity, "voltage": voltage, "saturated": saturated,
+        "power_state": power_state, "mode": mode})
+
+
 class SessionLog:
     """One supervisor session written to ``<log_dir>/<session id>.mcap``.
 
@@ -147,6 +158,7 @@ class SessionLog:
         # The hot path skips the topic lookup: channel ids of /can/rx and /can/tx, registered
         # by their first frame (a log holds only the channels it has messages on).
         self._frame_channels: list[int | None] = [None, None]
+        self._joint_channels: dict[int, int] = {}
         self._write_deferred = self.mcap.write_deferred
 
     @property
@@ -214,8 +226,49 @@ class SessionLog:
             "source": source, "dest": dest, "trigger": trigger, "reason": reason})
 
     def joint_state(self, now: float, message: dict[str, Any]) -> None:
-        """Log one joint state (an ``armreg.JointState``)."""
+        """Log one joint state (an ``armreg.JointState``), encoded now."""
         self.mcap.write(f"/joint/{message['node_id']}/state", JOINT_STATE, now, message)
+
+    def joint_fields(self, now: float, node_id: int, position_deg: float,
+                     setpoint_deg: float | None, velocity_dps: float, voltage: float,
+                     saturated: bool, power_state: str | None, mode: str | None) -> None:
+        """Log one joint state from its fields; the JSON is made on the writer thread.
+
+        The same record as :meth:`joint_state` (``error_deg`` is set-point - position), without
+        a dict or an encoding on the caller's thread.
+
+        Parameters
+        ----------
+        now : float
+            Log time, s on the session clock (the FEEDBACK frame's reception).
+        node_id : int
+            The joint's drive.
+        position_deg, setpoint_deg : float, float or None
+            Position and the set-point in force (None before the first), deg.
+        velocity_dps, voltage : float
+            Velocity, deg/s, and applied voltage, V.
+        saturated : bool
+            Voltage at its limit.
+        power_state, mode : str or None
+            The drive's state and mode names, None while unknown.
+
+        Raises
+        ------
+        ValueError
+            If a number is NaN or infinite (nothing is logged).
+        """
+        for value in (position_deg, velocity_dps, voltage):
+            if not math.isfinite(value):
+                finite(value)
+        if setpoint_deg is not None and not math.isfinite(setpoint_deg):
+            finite(setpoint_deg)
+        channel = self._joint_channels.get(node_id)
+        if channel is None:
+            channel = self._joint_channels[node_id] = self.mcap.channel(
+                f"/joint/{node_id}/state", JOINT_STATE)
+        self._write_deferred(channel, now, None, _joint_json,
+                             (node_id, position_deg, setpoint_deg, velocity_dps, voltage,
+                              bool(saturated), power_state, mode))
 
     def record(self, topic: str, schema: dict[str, Any], now: float,
                message: dict[str, Any]) -> None:

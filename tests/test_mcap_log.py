@@ -212,3 +212,26 @@ def test_a_killed_writer_leaves_a_salvageable_prefix(tmp_path: Path) -> None:
     counts = [m[3]["i"] for m in _read(salvaged)]
     assert counts == list(range(len(counts)))  # in order, no gap
     assert len(counts) >= safe
+
+
+def test_joint_fields_log_the_same_record_as_joint_state(tmp_path: Path) -> None:
+    log = SessionLog(tmp_path, "test")
+    cases = [(1, 12.5, 12.75, -3.0, 1.25, True, "ENABLED", "POSITION"),
+             (2, -0.001, None, 0.0, 0.0, False, None, None)]
+    for k, (node, position, setpoint, velocity, voltage, saturated, state, mode) in enumerate(
+            cases):
+        log.joint_state(0.01 * k, {
+            "node_id": node, "position_deg": position, "setpoint_deg": setpoint,
+            "error_deg": None if setpoint is None else setpoint - position,
+            "velocity_dps": velocity, "voltage": voltage, "saturated": saturated,
+            "power_state": state, "mode": mode})
+        log.joint_fields(0.01 * k, node, position, setpoint, velocity, voltage, saturated,
+                         state, mode)
+    with pytest.raises(ValueError, match="not JSON compliant"):
+        log.joint_fields(1.0, 1, math.nan, None, 0.0, 0.0, False, None, None)
+    with pytest.raises(ValueError, match="not JSON compliant"):
+        log.joint_fields(1.0, 1, 0.0, math.inf, 0.0, 0.0, False, None, None)
+    messages = _read(log.close())
+    assert len(messages) == 4
+    for a, b in zip(messages[0::2], messages[1::2], strict=True):
+        assert a == b

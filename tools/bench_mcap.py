@@ -19,7 +19,7 @@ compression (speed and file size; needs the log of this commit). A control loop 
 logging is timed too: its wake-up lateness is what the machine's load alone costs.
 
 Usage: ``python tools/bench_mcap.py [--sim-seconds S] [--realtime-seconds S] [--repeat N]
-[--compression LIST] [--json FILE]``.
+[--compression LIST] [--joint-fields] [--json FILE]``.
 """
 
 from __future__ import annotations
@@ -41,6 +41,8 @@ NODES = (1, 2, 3)
 #: Host cycle (SETPOINT, FEEDBACK) and heartbeat/STATUS period, s.
 CYCLE = 0.002
 SLOW_EVERY = 25  # cycles: 50 ms
+#: Log joint states through SessionLog.joint_fields (--joint-fields) instead of joint_state.
+FIELDS = False
 #: Distinct cycles prepared in advance, so frame building is not part of what is timed.
 PREPARED = 500
 
@@ -80,8 +82,14 @@ def _cycle(log: SessionLog, prepared: tuple[list[can.Message], list[can.Message]
         log.frame(msg, True, now)
     for msg in rx:
         log.frame(msg, False, now)
-    for state in joints:
-        log.joint_state(now, state)
+    if FIELDS:
+        for j in joints:
+            log.joint_fields(now, j["node_id"], j["position_deg"],  # type: ignore[attr-defined, unused-ignore]
+                             j["setpoint_deg"], j["velocity_dps"], j["voltage"], j["saturated"],
+                             j["power_state"], j["mode"])
+    else:
+        for state in joints:
+            log.joint_state(now, state)
     if k % SLOW_EVERY == 0:
         log.frame(slow[0], True, now)
         for msg in slow[1:]:
@@ -184,8 +192,12 @@ def main() -> None:
     parser.add_argument("--compression", default="",
                         help="comma-separated chunk compressions to compare (zstd:LEVEL, lz4, "
                              "none)")
+    parser.add_argument("--joint-fields", action="store_true",
+                        help="log joint states with SessionLog.joint_fields (virtual time)")
     parser.add_argument("--json", type=Path, help="also write the figures to this file")
     args = parser.parse_args()
+    global FIELDS
+    FIELDS = args.joint_fields
     cycles = _prepare()
     compressions = {}
     for choice in filter(None, args.compression.split(",")):
