@@ -6,9 +6,12 @@ import argparse
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
-import can
+if TYPE_CHECKING:
+    # python-can is imported where a bus is opened: the command line registers the bus
+    # options without loading it.
+    import can
 
 
 class TimeBase(Protocol):
@@ -88,6 +91,8 @@ class BusSelection:
                                    ("bitrate", self.bitrate)) if v is not None}
         if "interface" in given or "channel" in given:
             return given
+        import can
+
         try:
             config = can.util.load_config()
         except can.CanInterfaceNotImplementedError:
@@ -149,6 +154,8 @@ def open_connection(selection: BusSelection) -> Connection:
         return open_embedded(selection.plant, selection.hand)
     if selection.plant is not None or selection.hand is not None:
         raise BusError("--plant and --hand configure the embedded simulator, not a real bus")
+    import can
+
     try:
         bus = can.Bus(**config)
     except (can.CanError, ValueError, ImportError, OSError) as exc:

@@ -40,6 +40,7 @@ from numpy.typing import NDArray
 from scipy.optimize import brentq
 from scipy.signal import lfilter
 
+from armreg_embedded.defaults import DESIGN_B_MULTIPLIER, DESIGN_POT, DESIGN_TS, DRIVE_LOOP_HZ
 from armreg_embedded.fit import JointModel
 from dbc.drive_law import (
     LoopGains,
@@ -86,10 +87,10 @@ class DesignSpec:
         Largest D-term voltage step per encoder count allowed, as a fraction of ``v_limit``.
     """
 
-    pot: float = 0.05
-    ts: float = 0.12
-    b_multiplier: float = 10.0
-    loop_hz: float = 1000.0
+    pot: float = DESIGN_POT
+    ts: float = DESIGN_TS
+    b_multiplier: float = DESIGN_B_MULTIPLIER
+    loop_hz: float = DRIVE_LOOP_HZ
     v_limit: float = 48.0
     filter_ratio: float = 1.0
     pot_tolerance: float = 0.005

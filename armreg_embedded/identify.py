@@ -15,14 +15,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from armreg_embedded.defaults import PAPER_P_GAINS, PAPER_STEPS_DEG
 from armreg_embedded.drives import Feedback, SetPoint, first_tick_after
 from armreg_embedded.fit import FitResult, StepResponse, fit_joint
 from dbc.typechecking import NodeId
 
-#: Paper's identification gains, V/deg, and representative steps, deg, per joint.
-PAPER_P_GAINS: dict[NodeId, float] = {1: 0.06, 2: 0.095, 3: 0.165}
+#: Paper's representative steps, deg, per joint (its gains and steps: armreg_embedded.defaults).
 PAPER_REPRESENTATIVE_DEG: dict[NodeId, float] = {1: 30.0, 2: 25.0, 3: 30.0}
-PAPER_STEPS_DEG: tuple[float, ...] = tuple(5.0 * k for k in range(1, 11))
 
 
 @dataclass(frozen=True)

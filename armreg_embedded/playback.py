@@ -19,6 +19,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.signal import savgol_filter
 
+# Re-exported: the session takes the default tolerance from here with the playback it runs.
+from armreg_embedded.defaults import PATH_TOLERANCE as PATH_TOLERANCE
 from armreg_embedded.drives import FRAME_TIME, Feedback, SetPoint
 from armreg_embedded.route import Route
 from dbc.typechecking import NodeId
@@ -28,8 +30,6 @@ FloatArray = NDArray[np.float64]
 #: Window of the smoothing filter, s: well below the fastest human stroke (~0.3 s), well
 #: above the encoder's quantisation steps at the feedback rate.
 SMOOTHING_WINDOW = 0.04
-#: Default path tolerance, deg: beyond it every joint stops and the supervisor faults.
-PATH_TOLERANCE = 2.0
 #: Pause, resume and stop change the path speed over this long, s.
 RATE_RAMP = 0.3
 #: Goal reached when every joint is this close, deg, for SETTLE_TIME s (or SETTLE_TIMEOUT).

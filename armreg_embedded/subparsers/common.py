@@ -1,4 +1,7 @@
-"""What the subcommands share: data and log folders, opening a session on the chosen bus."""
+"""What the subcommands share: data and log folders, opening a session on the chosen bus.
+
+Only argparse registration happens at import; the session and its stack load when one opens.
+"""
 
 from __future__ import annotations
 
@@ -6,9 +9,12 @@ import argparse
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from armreg_embedded.connection import BusSelection, open_connection
-from armreg_embedded.session import DataPaths, Session
+
+if TYPE_CHECKING:
+    from armreg_embedded.session import Session
 
 DEFAULT_DATA = Path("armreg-data")
 
@@ -30,6 +36,8 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
 @contextmanager
 def open_session(args: argparse.Namespace) -> Iterator[Session]:
     """Open the bus and a started session on it; close both afterwards."""
+    from armreg_embedded.session import DataPaths, Session
+
     with open_connection(BusSelection.from_args(args)) as connection:
         session = Session(connection, DataPaths.under(args.data, args.log_dir), print)
         try:

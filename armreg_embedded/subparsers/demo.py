@@ -6,25 +6,20 @@ import argparse
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
-
-from armreg_embedded.design import DesignSpec
-from armreg_embedded.evaluation import RunEvaluation, evaluate, evaluation_table
-from armreg_embedded.report import (
-    PAPER_EQ8_MODELS,
-    formula_notes,
-    models_table,
-    paper_verification_table,
-    table,
-    tracking_table,
-)
-from armreg_embedded.route import Route
-from armreg_embedded.session import DataPaths, PlaybackResult, Session, fit_record
-from armreg_embedded.simulator import EmbeddedConnection, Linearisation, open_embedded
 from armreg_embedded.subparsers.design import design_and_report
 from armreg_embedded.subparsers.identify import add_plan_arguments, plans_from
+
+if TYPE_CHECKING:
+    from armreg_embedded.design import DesignSpec
+    from armreg_embedded.evaluation import RunEvaluation
+    from armreg_embedded.route import Route
+    from armreg_embedded.session import PlaybackResult, Session
+    from armreg_embedded.simulator import EmbeddedConnection, Linearisation
+
+    #: One playback of the demo: its name, result, the route played and its conditions.
+    Run = tuple[str, PlaybackResult, Route, dict[str, Any]]
 
 DEFAULT_DIR = Path("armreg-demo")
 DEMO_ROUTE = "painting-pass"
@@ -60,6 +55,12 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
 
 
 def _do_demo(args: argparse.Namespace) -> int:
+    from armreg_embedded.design import DesignSpec
+    from armreg_embedded.evaluation import evaluate, evaluation_table
+    from armreg_embedded.report import formula_notes, models_table, tracking_table
+    from armreg_embedded.session import DataPaths, Session, fit_record
+    from armreg_embedded.simulator import open_embedded
+
     wall_start = time.perf_counter()
     paths = DataPaths(args.log_dir / "profile.json", args.log_dir / "routes", args.log_dir)
     connection = open_embedded(args.plant, args.hand, paced=args.realtime)
@@ -100,12 +101,14 @@ def _do_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-Run = tuple[str, PlaybackResult, Route, dict[str, Any]]
-
-
 def _playbacks(session: Session, connection: EmbeddedConnection, route: Route,
                spec: DesignSpec) -> list[Run]:
     """Play the taught route as designed and under every robustness condition."""
+    import numpy as np
+
+    from armreg_embedded.report import paper_verification_table
+    from armreg_embedded.route import Route
+
     ours = {"gains": "ours", "payload_kg": 0.0}
     runs: list[Run] = [
         ("ours, feed-forward", session.playback(feedforward=True), route,
@@ -142,6 +145,10 @@ def _pose(pose: list[float]) -> str:
 
 def _truth_models_table(session: Session, linear: list[Linearisation]) -> str:
     """Tabulate the identified models beside the arm's true linearisation and eq. 8."""
+    import numpy as np
+
+    from armreg_embedded.report import PAPER_EQ8_MODELS, table
+
     rows: list[list[object]] = []
     for node, true in zip(session.drives.nodes, linear, strict=True):
         model = session.profile.model(node) or {}

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import argparse
+from typing import TYPE_CHECKING
 
-from armreg_embedded.design import DesignSpec
-from armreg_embedded.report import gains_table, table, verification_table
-from armreg_embedded.session import Session
+from armreg_embedded.defaults import DESIGN_B_MULTIPLIER, DESIGN_POT, DESIGN_TS, DRIVE_LOOP_HZ
 from armreg_embedded.subparsers.common import add_bus_arguments, open_session
+
+if TYPE_CHECKING:
+    from armreg_embedded.design import DesignSpec
+    from armreg_embedded.session import Session
 
 #: Saturating step the design is also tried with, deg.
 LARGE_STEP = 30.0
@@ -22,14 +25,14 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
                     "at the drive's loop rate, verified with python-control, downloaded and "
                     "read back.")
     add_bus_arguments(parser)
-    parser.add_argument("--pot", type=float, default=DesignSpec.pot,
-                        help="percent overshoot as a fraction (default 0.05)")
-    parser.add_argument("--ts", type=float, default=DesignSpec.ts,
-                        help="settling time, s, 2 %% criterion (default 0.12)")
-    parser.add_argument("--b-multiplier", type=float, default=DesignSpec.b_multiplier,
-                        help="third pole b = this × zd wd (default 10)")
-    parser.add_argument("--loop-hz", type=float, default=DesignSpec.loop_hz,
-                        help="drive control-loop rate, Hz (default 1000)")
+    parser.add_argument("--pot", type=float, default=DESIGN_POT,
+                        help="percent overshoot as a fraction (default %(default)g)")
+    parser.add_argument("--ts", type=float, default=DESIGN_TS,
+                        help="settling time, s, 2 %% criterion (default %(default)g)")
+    parser.add_argument("--b-multiplier", type=float, default=DESIGN_B_MULTIPLIER,
+                        help="third pole b = this × zd wd (default %(default)g)")
+    parser.add_argument("--loop-hz", type=float, default=DRIVE_LOOP_HZ,
+                        help="drive control-loop rate, Hz (default %(default)g)")
     parser.add_argument("--paper-gains", action="store_true",
                         help="download the paper's final gains (eq. 9) instead, for comparison")
     parser.add_argument("--step-test", action="store_true",
@@ -39,6 +42,8 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
 
 def spec_from(args: argparse.Namespace) -> DesignSpec:
     """Return the design spec of the command line."""
+    from armreg_embedded.design import DesignSpec
+
     return DesignSpec(pot=args.pot, ts=args.ts, b_multiplier=args.b_multiplier,
                       loop_hz=args.loop_hz)
 
@@ -46,6 +51,8 @@ def spec_from(args: argparse.Namespace) -> DesignSpec:
 def design_and_report(session: Session, spec: DesignSpec, paper_gains: bool,
                       step_test: bool) -> None:
     """Design, print the gains beside the paper's and the verification, step-test on request."""
+    from armreg_embedded.report import gains_table, table, verification_table
+
     designs = session.design(spec, paper_gains)
     models = {n: (m["K"], m["a"]) for n in designs if (m := session.profile.model(n))}
     print(gains_table(designs, models, spec))

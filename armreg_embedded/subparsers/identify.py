@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
-from armreg_embedded.identify import JointPlan, paper_plan
-from armreg_embedded.report import formula_notes, models_table
-from armreg_embedded.session import fit_record
+from armreg_embedded.defaults import PAPER_P_GAINS, PAPER_STEPS_DEG
 from armreg_embedded.subparsers.common import add_bus_arguments, open_session
+
+if TYPE_CHECKING:
+    from armreg_embedded.identify import JointPlan
 
 
 def _node_values(text: str) -> dict[int, float]:
@@ -30,12 +32,17 @@ def _steps(text: str) -> tuple[float, ...]:
     return steps
 
 
+#: The paper's step sizes as the help shows them: 5,10,…,50.
+_PAPER_STEPS = f"{PAPER_STEPS_DEG[0]:g},{PAPER_STEPS_DEG[1]:g},…,{PAPER_STEPS_DEG[-1]:g}"
+
+
 def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register ``identify``."""
+    gains = ", ".join(f"{gain:g}" for _, gain in sorted(PAPER_P_GAINS.items()))
     parser = subparsers.add_parser(
         "identify", help="identify every joint's model from P-controlled steps",
-        description="IDENTIFY: the paper's plan (P = 0.06, 0.095, 0.165 V/deg; steps 5…50 deg "
-                    "by 5, each held until settled, then back), least-squares fit of K, a and "
+        description=f"IDENTIFY: the paper's plan (P = {gains} V/deg; steps {_PAPER_STEPS} deg, "
+                    "each held until settled, then back), least-squares fit of K, a and "
                     "Coulomb friction over all steps, models stored in the profile.")
     add_bus_arguments(parser)
     add_plan_arguments(parser)
@@ -49,7 +56,7 @@ def add_plan_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hold-gain", type=_node_values, default={},
                         help="P gain per joint, V/deg, that holds it while another joint "
                              "steps (default: its P gain, as the paper)")
-    parser.add_argument("--steps", type=_steps, help="step sizes, deg (default 5,10,…,50)")
+    parser.add_argument("--steps", type=_steps, help=f"step sizes, deg (default {_PAPER_STEPS})")
     parser.add_argument("--simultaneous", action="store_true",
                         help="all joints step together, each under its own drive's P loop "
                              "(default, as the paper: one joint at a time, the others held)")
@@ -57,6 +64,8 @@ def add_plan_arguments(parser: argparse.ArgumentParser) -> None:
 
 def plans_from(args: argparse.Namespace, nodes: tuple[int, ...]) -> tuple[JointPlan, ...]:
     """Return the paper's plan with the command line's changes."""
+    from armreg_embedded.identify import paper_plan
+
     plans = []
     for plan in paper_plan(nodes):
         plans.append(replace(plan, p_gain=args.p_gain.get(plan.node_id, plan.p_gain),
@@ -66,6 +75,9 @@ def plans_from(args: argparse.Namespace, nodes: tuple[int, ...]) -> tuple[JointP
 
 
 def _do_identify(args: argparse.Namespace) -> int:
+    from armreg_embedded.report import formula_notes, models_table
+    from armreg_embedded.session import fit_record
+
     with open_session(args) as session:
         fits = session.identify(plans_from(args, session.drives.nodes),
                                 sequential=not args.simultaneous)

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from armreg_embedded.playback import PATH_TOLERANCE
-from armreg_embedded.report import tracking_table
+from armreg_embedded.defaults import PATH_TOLERANCE
 from armreg_embedded.subparsers.common import add_bus_arguments, open_session
 
 
@@ -28,6 +27,8 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
 
 
 def _do_playback(args: argparse.Namespace) -> int:
+    from armreg_embedded.report import tracking_table
+
     with open_session(args) as session:
         session.select_route(args.route)
         session.load_gains()

@@ -4,13 +4,17 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from armreg_embedded.route import RouteStore
-from armreg_embedded.session import DataPaths, JogMove
 from armreg_embedded.subparsers.common import add_bus_arguments, open_session
+
+if TYPE_CHECKING:
+    from armreg_embedded.session import JogMove
 
 
 def _jog_moves(text: str) -> list[JogMove]:
+    from armreg_embedded.session import JogMove
+
     moves = []
     for item in text.split(","):
         try:
@@ -45,6 +49,9 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
 
 
 def _do_teach(args: argparse.Namespace) -> int:
+    from armreg_embedded.route import RouteStore
+    from armreg_embedded.session import DataPaths
+
     store = RouteStore(DataPaths.under(args.data, args.log_dir).routes)
     if args.list:
         for name in store.names():
