@@ -26,15 +26,11 @@ from mcap.stream_reader import breakup_chunk
 
 from armreg_embedded import __version__, cli
 from armreg_embedded.identify import paper_plan
-from armreg_embedded.log_tools import (
-    SessionLogFile,
-    compare_text,
-    export_candump,
-    export_csv,
-    info_text,
-    phases,
-    write_report,
-)
+from armreg_embedded.logs.compare import compare_text
+from armreg_embedded.logs.export import export_candump, export_csv
+from armreg_embedded.logs.info import info_text
+from armreg_embedded.logs.read import SessionLogFile, phases
+from armreg_embedded.logs.report import write_report
 from armreg_embedded.route import RouteStore
 from armreg_embedded.salvage import LogError, salvage, salvage_leftovers
 from armreg_embedded.session import DataPaths, PlaybackResult, Session

@@ -6,16 +6,6 @@ import argparse
 import sys
 from pathlib import Path
 
-from armreg_embedded.log_tools import (
-    SessionLogFile,
-    compare_text,
-    export_candump,
-    export_csv,
-    info_text,
-    write_report,
-)
-from armreg_embedded.salvage import LogError, salvage, salvage_leftovers
-
 
 def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Register ``log`` and its actions."""
@@ -72,18 +62,28 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
 
 
 def _do_info(args: argparse.Namespace) -> int:
+    from armreg_embedded.logs.info import info_text
+    from armreg_embedded.logs.read import SessionLogFile
+
     with SessionLogFile(args.file) as log:
         print(info_text(log))
     return 0
 
 
 def _do_report(args: argparse.Namespace) -> int:
+    from armreg_embedded.logs.read import SessionLogFile
+    from armreg_embedded.logs.report import write_report
+
     with SessionLogFile(args.file) as log:
         print(f"wrote {write_report(log, args.out)}")
     return 0
 
 
 def _do_export(args: argparse.Namespace) -> int:
+    from armreg_embedded.logs.export import export_candump, export_csv
+    from armreg_embedded.logs.read import SessionLogFile
+    from armreg_embedded.salvage import LogError
+
     if args.csv is None and args.candump is None:
         raise LogError("nothing to export: give --csv DIR and/or --candump FILE")
     with SessionLogFile(args.file) as log:
@@ -96,12 +96,18 @@ def _do_export(args: argparse.Namespace) -> int:
 
 
 def _do_compare(args: argparse.Namespace) -> int:
+    from armreg_embedded.logs.compare import compare_text
+    from armreg_embedded.logs.read import SessionLogFile
+
     with SessionLogFile(args.a) as a, SessionLogFile(args.b) as b:
         print(compare_text(a, b))
     return 0
 
 
 def _do_recover(args: argparse.Namespace) -> int:
+    from armreg_embedded.logs.read import SessionLogFile
+    from armreg_embedded.salvage import salvage, salvage_leftovers
+
     if args.path.is_dir():
         salvaged = salvage_leftovers(
             args.path, warn=lambda text: print(f"warning: {text}", file=sys.stderr))

@@ -1,0 +1,192 @@
+"""Read a finished MCAP log: its metadata, topics, decoded messages and supervisor phases."""
+
+from __future__ import annotations
+
+import json
+import struct
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.exceptions import InvalidMagic, McapError
+from mcap.reader import McapReader, make_reader
+from mcap.records import Attachment, Metadata
+
+from armreg_embedded.salvage import LogError
+from dbc.mcap_log import ACTIVE_SUFFIX
+
+
+@dataclass(frozen=True)
+class Logged:
+    """One logged message.
+
+    Attributes
+    ----------
+    topic : str
+        Channel topic.
+    log_time, publish_time : int
+        When it was logged and when it was produced, ns since the Unix epoch.
+    data : dict
+        The decoded JSON message.
+    """
+
+    topic: str
+    log_time: int
+    publish_time: int
+    data: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class TopicInfo:
+    """A channel of a log: topic, schema title and how many messages it holds."""
+
+    topic: str
+    schema: str
+    messages: int
+
+
+@dataclass(frozen=True)
+class Phase:
+    """A stretch of a session in one supervisor state.
+
+    Attributes
+    ----------
+    state : str
+        Supervisor state.
+    start, end : int
+        Entered and left, ns since the Unix epoch (the log's end for the last phase).
+    reason : str
+        Why it was entered.
+    """
+
+    state: str
+    start: int
+    end: int
+    reason: str
+
+    @property
+    def duration_s(self) -> float:
+        """Length, s."""
+        return (self.end - self.start) / 1e9
+
+
+class SessionLogFile:
+    """A finished MCAP log (a session log or the simulator's ground truth), opened for reading.
+
+    Parameters
+    ----------
+    path : Path
+        The ``.mcap`` file.
+
+    Raises
+    ------
+    LogError
+        If it cannot be read, is no MCAP file, or is an unfinished leftover.
+    """
+
+    def __init__(self, path: Path) -> None:
+        if path.name.endswith(ACTIVE_SUFFIX):
+            raise LogError(f"{path} is the leftover of a crashed session: run "
+                           f"'armreg log recover {path}' first")
+        self.path = path
+        try:
+            self._stream: IO[bytes] = open(path, "rb")  # noqa: SIM115 - closed in close()
+        except OSError as exc:
+            raise LogError(f"{path}: {exc.strerror}") from None
+        try:
+            self._reader: McapReader = make_reader(self._stream)
+            self.header = self._reader.get_header()
+            summary = self._reader.get_summary()
+            if summary is None or summary.statistics is None:
+                raise LogError(f"{path} has no summary: not a finished log")
+            self.metadata: list[Metadata] = list(self._reader.iter_metadata())
+            self.attachments: list[Attachment] = list(self._reader.iter_attachments())
+        except InvalidMagic:
+            self._stream.close()
+            raise LogError(f"{path} is not an MCAP file") from None
+        except (McapError, ValueError, struct.error) as exc:
+            self._stream.close()
+            raise LogError(f"{path} is not a readable MCAP log ({exc})") from None
+        except LogError:
+            self._stream.close()
+            raise
+        self._summary = summary
+        self._statistics = summary.statistics
+
+    def close(self) -> None:
+        """Close the file."""
+        self._stream.close()
+
+    def __enter__(self) -> SessionLogFile:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def start(self) -> int:
+        """Log time of the first message, ns since the Unix epoch."""
+        return int(self._statistics.message_start_time)
+
+    @property
+    def end(self) -> int:
+        """Log time of the last message, ns since the Unix epoch."""
+        return int(self._statistics.message_end_time)
+
+    @property
+    def message_count(self) -> int:
+        """Messages in the log."""
+        return int(self._statistics.message_count)
+
+    def seconds(self, log_time: int) -> float:
+        """Return a log time as s from the first message."""
+        return (log_time - self.start) / 1e9
+
+    def meta(self, name: str) -> dict[str, str]:
+        """Return the last metadata record of that name ({} if there is none)."""
+        return next((m.metadata for m in reversed(self.metadata) if m.name == name), {})
+
+    def topics(self) -> list[TopicInfo]:
+        """Return the channels in topic order with their schema titles and message counts."""
+        counts = self._statistics.channel_message_counts
+        schemas = self._summary.schemas
+        return sorted(
+            (TopicInfo(c.topic, schemas[c.schema_id].name if c.schema_id in schemas else "",
+                       int(counts.get(c.id, 0)))
+             for c in self._summary.channels.values()), key=lambda t: t.topic)
+
+    def messages(self, topics: Iterable[str] | None, start: int | None = None,
+                 end: int | None = None, in_time_order: bool = True) -> Iterator[Logged]:
+        """Yield the messages of some topics, decoded.
+
+        Parameters
+        ----------
+        topics : iterable of str or None
+            Topics to read; every topic when None.
+        start, end : int or None
+            Only messages logged at or after ``start`` and before ``end``, ns.
+        in_time_order : bool
+            In log-time order; False is faster and yields them in the order written.
+        """
+        for _, channel, message in self._reader.iter_messages(
+                topics=None if topics is None else list(topics), starting_at=start,
+                ending_before=end, log_time_order=in_time_order):
+            yield Logged(channel.topic, message.log_time, message.publish_time,
+                         json.loads(message.data))
+
+    def records(self, topic: str) -> list[dict[str, Any]]:
+        """Return every message of a topic, decoded, in log-time order."""
+        return [m.data for m in self.messages([topic])]
+
+
+def phases(log: SessionLogFile) -> list[Phase]:
+    """Return the supervisor phases of a session from its ``/supervisor/state`` changes."""
+    changes = list(log.messages(["/supervisor/state"]))
+    if not changes:
+        return []
+    out = [Phase(changes[0].data["source"], log.start, changes[0].log_time, "session start")]
+    for change, following in zip(changes, [*changes[1:], None], strict=True):
+        end = following.log_time if following is not None else log.end
+        out.append(Phase(change.data["dest"], change.log_time, end, change.data["reason"]))
+    return out
