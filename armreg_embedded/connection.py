@@ -8,6 +8,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
+from dbc.errors import ArmregError
+
 if TYPE_CHECKING:
     # python-can is imported where a bus is opened: the command line registers the bus
     # options without loading it.
@@ -136,7 +138,7 @@ class Connection:
         self.close()
 
 
-class BusError(RuntimeError):
+class BusError(ArmregError, RuntimeError):
     """The selected bus cannot be opened."""
 
 

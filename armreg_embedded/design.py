@@ -48,12 +48,13 @@ from dbc.drive_law import (
     counts_per_rev_of,
     measured_angle,
 )
+from dbc.errors import ArmregError
 from dbc.joint_equation import JointEquation
 
 Array = NDArray[np.floating[Any]]
 
 
-class DesignError(ValueError):
+class DesignError(ArmregError, ValueError):
     """A spec that cannot be met for this joint; the message is a one-line reason."""
 
 

@@ -18,6 +18,7 @@ import can
 
 from armreg_embedded.connection import Connection
 from dbc import protocol
+from dbc.errors import ArmregError
 from dbc.protocol import (
     DriveCommand,
     DriveMode,
@@ -62,7 +63,7 @@ def first_tick_after(sent_at: float, tick_seen: float, loop_hz: float) -> float:
     return tick_seen + math.ceil((sent_at + FRAME_TIME - tick_seen) / period) * period
 
 
-class DriveError(RuntimeError):
+class DriveError(ArmregError, RuntimeError):
     """A drive did not answer, answered with an error, or does not speak our protocol."""
 
 

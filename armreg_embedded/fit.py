@@ -13,6 +13,7 @@ from scipy.integrate import cumulative_trapezoid
 from scipy.optimize import brentq, least_squares
 
 from dbc.drive_law import p_output, proportional
+from dbc.errors import ArmregError
 from dbc.joint_equation import JointEquation, friction_direction, zoh_coefficients
 
 FloatArray = NDArray[np.float64]
@@ -23,7 +24,7 @@ MIN_MOTION_QUANTA = 20.0
 SETTLING_BAND = 0.02
 
 
-class FitError(ValueError):
+class FitError(ArmregError, ValueError):
     """An identification that must not be used; the message says why."""
 
 

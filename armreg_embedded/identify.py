@@ -18,6 +18,7 @@ import numpy as np
 from armreg_embedded.defaults import PAPER_P_GAINS, PAPER_STEPS_DEG
 from armreg_embedded.drives import Feedback, SetPoint, first_tick_after
 from armreg_embedded.fit import FitResult, StepResponse, fit_joint
+from dbc.errors import ArmregError
 from dbc.typechecking import NodeId
 
 #: Paper's representative steps, deg, per joint (its gains and steps: armreg_embedded.defaults).
@@ -75,7 +76,7 @@ def paper_plan(nodes: Sequence[NodeId]) -> tuple[JointPlan, ...]:
                  for n in nodes)
 
 
-class IdentificationError(RuntimeError):
+class IdentificationError(ArmregError, RuntimeError):
     """Identification could not be completed or its result must not be used."""
 
 

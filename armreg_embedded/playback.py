@@ -23,6 +23,7 @@ from scipy.signal import savgol_filter
 from armreg_embedded.defaults import PATH_TOLERANCE as PATH_TOLERANCE
 from armreg_embedded.drives import FRAME_TIME, Feedback, SetPoint
 from armreg_embedded.route import Route
+from dbc.errors import ArmregError
 from dbc.typechecking import NodeId
 
 FloatArray = NDArray[np.float64]
@@ -40,7 +41,7 @@ SETTLE_TIMEOUT = 2.0
 FRICTION_BLEND = 0.5
 
 
-class PlaybackError(RuntimeError):
+class PlaybackError(ArmregError, RuntimeError):
     """A route that cannot be played, or a playback stopped by the path tolerance."""
 
 

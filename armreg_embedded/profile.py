@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dbc.errors import ArmregError
 from dbc.typechecking import NodeId
 
 PROFILE_FORMAT = "armreg-profile"
@@ -28,7 +29,7 @@ GAIN_KEYS = ("loop_rate", "kp", "ki", "kd", "setpoint_weight_p", "setpoint_weigh
              "derivative_filter", "stop_gain")
 
 
-class ProfileError(ValueError):
+class ProfileError(ArmregError, ValueError):
     """A profile file that cannot be used; the message is one line."""
 
 

@@ -22,11 +22,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from dbc.errors import ArmregError
+
 CSV_HEADER = ("t", "j1", "j2", "j3")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
-class RouteError(ValueError):
+class RouteError(ArmregError, ValueError):
     """A route, route file or route name that cannot be used; one line."""
 
 

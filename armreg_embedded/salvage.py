@@ -23,6 +23,7 @@ from mcap.records import Attachment, Channel, DataEnd, Header, Message, Metadata
 from mcap.stream_reader import StreamReader
 from mcap.writer import Writer
 
+from dbc.errors import ArmregError
 from dbc.mcap_log import ACTIVE_SUFFIX, FLUSH_INTERVAL
 
 _MAGIC = b"\x89MCAP0\r\n"
@@ -34,7 +35,7 @@ _RECORD_HEAD = struct.Struct("<BQ")
 LEFTOVER_MIN_AGE = 10.0 * FLUSH_INTERVAL
 
 
-class LogError(RuntimeError):
+class LogError(ArmregError, RuntimeError):
     """A log that cannot be read, salvaged or analysed; the message says why, in one line."""
 
 

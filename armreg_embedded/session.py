@@ -70,6 +70,7 @@ from armreg_embedded.session_log import (
 )
 from armreg_embedded.supervisor import StateChange, Supervisor, SupervisorState
 from armreg_embedded.teach import STILL_BAND, STILL_TIME, Jogger, RouteRecorder
+from dbc.errors import ArmregError
 from dbc.protocol import DriveCommand, DriveMode, FaultCode, PowerState
 from dbc.typechecking import NodeId
 
@@ -84,7 +85,7 @@ TRACKING_WEIGHTS = {"setpoint_weight_p": 1.0, "setpoint_weight_d": 1.0}
 PLAYBACK_VOLTAGE_SHARE = 0.5
 
 
-class PhaseError(RuntimeError):
+class PhaseError(ArmregError, RuntimeError):
     """A phase stopped before its end (drive fault, missed heartbeats, E-stop)."""
 
 

@@ -20,6 +20,7 @@ from typing import Protocol, TypedDict
 from transitions import EventData, Machine, MachineError
 
 from dbc import protocol
+from dbc.errors import ArmregError
 from dbc.typechecking import Seconds
 
 
@@ -92,7 +93,7 @@ class StateChange:
     reason: str
 
 
-class TransitionRefused(Exception):  # noqa: N818 (the name is the agreed interface)
+class TransitionRefused(ArmregError):  # noqa: N818 (the name is the agreed interface)
     """A trigger was refused; the supervisor's state is unchanged.
 
     Parameters

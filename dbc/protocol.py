@@ -26,6 +26,7 @@ import can
 from cantools.database.can import Database, Message, Signal
 from crccheck.crc import Crc8SaeJ1850
 
+from dbc.errors import ArmregError
 from dbc.typechecking import NodeId, Seconds
 
 _DRIVE_MESSAGE = re.compile(r"^DRIVE(\d+)_(\w+)$")
@@ -118,7 +119,7 @@ _VALUE_TABLES: dict[str, type[IntEnum]] = {
 }
 
 
-class ProtocolError(ValueError):
+class ProtocolError(ArmregError, ValueError):
     """The DBC and this code disagree, or a frame cannot be built from the given values."""
 
 

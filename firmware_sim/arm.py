@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
+from dbc.errors import ArmregError
 from firmware_sim.plant import JointPhysics, MotorJointConfig, PlantConfig
 
 if TYPE_CHECKING:
@@ -37,7 +38,7 @@ REPRESENTATIVE_POSE_DEG = (0.0, 25.0, 0.0)
 WORKING_RANGE_DEG = ((-60.0, 60.0), (0.0, 50.0), (-60.0, 60.0))
 
 
-class ArmModelError(ValueError):
+class ArmModelError(ArmregError, ValueError):
     """An arm model that cannot be used; the message is one line naming the file and the key."""
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
+from dbc.errors import ArmregError
 from firmware_sim.plant import HandConfig
 
 CSV_HEADER = ("t", "j1", "j2", "j3")
@@ -17,7 +18,7 @@ CSV_HEADER = ("t", "j1", "j2", "j3")
 JOINT_COUNT = len(CSV_HEADER) - 1
 
 
-class HandRouteError(ValueError):
+class HandRouteError(ArmregError, ValueError):
     """A hand route that cannot be read or is invalid; the message is one line naming the row."""
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
 from dbc import drive_law
+from dbc.errors import ArmregError
 from dbc.joint_equation import JointEquation
 
 ARMS = Path(__file__).resolve().parent / "arms"
@@ -23,7 +24,7 @@ NODE_ID_RANGE = range(1, 16)
 """CAN node ids a drive may use (4 bits, 0 reserved for broadcast)."""
 
 
-class PlantFileError(ValueError):
+class PlantFileError(ArmregError, ValueError):
     """A plant file that cannot be read or is invalid; the message is one line naming the key."""
 
 

@@ -168,12 +168,21 @@ class SessionLogFile:
             Only messages logged at or after ``start`` and before ``end``, ns.
         in_time_order : bool
             In log-time order; False is faster and yields them in the order written.
+
+        Raises
+        ------
+        LogError
+            If a message is not JSON (a log some other tool wrote, in another encoding).
         """
         for _, channel, message in self._reader.iter_messages(
                 topics=None if topics is None else list(topics), starting_at=start,
                 ending_before=end, log_time_order=in_time_order):
-            yield Logged(channel.topic, message.log_time, message.publish_time,
-                         json.loads(message.data))
+            try:
+                data = json.loads(message.data)
+            except ValueError:  # JSONDecodeError and UnicodeDecodeError
+                raise LogError(f"{self.path}: a message on {channel.topic} is not JSON "
+                               f"(channel encoding {channel.message_encoding!r})") from None
+            yield Logged(channel.topic, message.log_time, message.publish_time, data)
 
     def records(self, topic: str) -> list[dict[str, Any]]:
         """Return every message of a topic, decoded, in log-time order."""

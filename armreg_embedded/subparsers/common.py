@@ -6,7 +6,8 @@ Only argparse registration happens at import; the session and its stack load whe
 from __future__ import annotations
 
 import argparse
-from collections.abc import Iterator
+import math
+from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -17,6 +18,26 @@ if TYPE_CHECKING:
     from armreg_embedded.session import Session
 
 DEFAULT_DATA = Path("armreg-data")
+
+
+def positive_float(text: str) -> float:
+    """Parse a finite number > 0 (an argparse type: NaN or inf would disable a limit)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 < value < math.inf:
+        raise argparse.ArgumentTypeError(f"must be finite and > 0, got {text!r}")
+    return value
+
+
+def unknown_joints(option: str, named: Iterable[int], nodes: Sequence[int]) -> str | None:
+    """Return one line on the joints an option names that are not on the bus, or None."""
+    unknown = sorted(set(named) - set(nodes))
+    if not unknown:
+        return None
+    return (f"{option} names joint(s) {', '.join(map(str, unknown))}, not on the bus "
+            f"(joints {', '.join(map(str, nodes))})")
 
 
 def add_data_arguments(parser: argparse.ArgumentParser, default: Path = DEFAULT_DATA) -> None:

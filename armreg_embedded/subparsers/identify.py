@@ -7,29 +7,30 @@ from dataclasses import replace
 from typing import TYPE_CHECKING
 
 from armreg_embedded.defaults import PAPER_P_GAINS, PAPER_STEPS_DEG
-from armreg_embedded.subparsers.common import add_bus_arguments, open_session
+from armreg_embedded.subparsers.common import (
+    add_bus_arguments,
+    open_session,
+    positive_float,
+    unknown_joints,
+)
 
 if TYPE_CHECKING:
     from armreg_embedded.identify import JointPlan
 
 
 def _node_values(text: str) -> dict[int, float]:
+    """Parse ``NODE=VALUE[,NODE=VALUE…]``: a P gain per joint, V/deg, finite and > 0."""
     pairs = (item.split("=") for item in text.split(","))
     try:
-        return {int(node): float(value) for node, value in pairs}
+        return {int(node): positive_float(value) for node, value in pairs}
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected NODE=VALUE[,NODE=VALUE…], got {text!r}")\
             from None
 
 
 def _steps(text: str) -> tuple[float, ...]:
-    try:
-        steps = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected step sizes in deg, got {text!r}") from None
-    if not steps or min(steps) <= 0:
-        raise argparse.ArgumentTypeError("step sizes must be positive")
-    return steps
+    """Parse step sizes, deg: ``5,10,20``, each finite and > 0."""
+    return tuple(positive_float(v) for v in text.split(","))
 
 
 #: The paper's step sizes as the help shows them: 5,10,…,50.
@@ -63,9 +64,18 @@ def add_plan_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def plans_from(args: argparse.Namespace, nodes: tuple[int, ...]) -> tuple[JointPlan, ...]:
-    """Return the paper's plan with the command line's changes."""
-    from armreg_embedded.identify import paper_plan
+    """Return the paper's plan with the command line's changes.
 
+    Raises
+    ------
+    IdentificationError
+        If ``--p-gain`` or ``--hold-gain`` names a joint that is not on the bus.
+    """
+    from armreg_embedded.identify import IdentificationError, paper_plan
+
+    for option, values in (("--p-gain", args.p_gain), ("--hold-gain", args.hold_gain)):
+        if (problem := unknown_joints(option, values, nodes)) is not None:
+            raise IdentificationError(problem)
     plans = []
     for plan in paper_plan(nodes):
         plans.append(replace(plan, p_gain=args.p_gain.get(plan.node_id, plan.p_gain),

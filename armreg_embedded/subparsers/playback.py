@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from armreg_embedded.defaults import PATH_TOLERANCE
-from armreg_embedded.subparsers.common import add_bus_arguments, open_session
+from armreg_embedded.subparsers.common import add_bus_arguments, open_session, positive_float
 
 
 def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
@@ -21,7 +21,7 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
                         help="speed override, 1 … 100 %% (default 100)")
     parser.add_argument("--no-feedforward", action="store_true",
                         help="feedback only, to see what the feed-forward brings")
-    parser.add_argument("--tolerance", type=float, default=PATH_TOLERANCE,
+    parser.add_argument("--tolerance", type=positive_float, default=PATH_TOLERANCE,
                         help=f"path tolerance, deg (default {PATH_TOLERANCE:g})")
     parser.set_defaults(func=_do_playback)
 

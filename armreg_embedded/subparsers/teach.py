@@ -6,7 +6,12 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from armreg_embedded.subparsers.common import add_bus_arguments, open_session
+from armreg_embedded.subparsers.common import (
+    add_bus_arguments,
+    open_session,
+    positive_float,
+    unknown_joints,
+)
 
 if TYPE_CHECKING:
     from armreg_embedded.session import JogMove
@@ -20,10 +25,12 @@ def _jog_moves(text: str) -> list[JogMove]:
         try:
             node, rest = item[0], item[1:]
             direction = {"+": 1, "-": -1}[rest[0]]
-            moves.append(JogMove(int(node), direction, float(rest[1:])))
-        except (KeyError, ValueError, IndexError):
+            # NaN or inf seconds would jog without end.
+            moves.append(JogMove(int(node), direction, positive_float(rest[1:])))
+        except (KeyError, ValueError, IndexError, argparse.ArgumentTypeError):
             raise argparse.ArgumentTypeError(
-                f"jog moves are JOINT±SECONDS[,…], e.g. 1+2.5,2-1, got {item!r}") from None
+                f"jog moves are JOINT±SECONDS[,…], SECONDS > 0, e.g. 1+2.5,2-1, got {item!r}"
+            ) from None
     return moves
 
 
@@ -39,7 +46,7 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
     parser.add_argument("--name", help="name of the route to teach (or import)")
     parser.add_argument("--jog", type=_jog_moves,
                         help="teach by jogging: JOINT±SECONDS moves, e.g. 1+2.5,3-1")
-    parser.add_argument("--max-duration", type=float, default=600.0,
+    parser.add_argument("--max-duration", type=positive_float, default=600.0,
                         help="longest teach, s (default 600)")
     parser.add_argument("--list", action="store_true", help="list the stored routes")
     parser.add_argument("--import", dest="import_csv", type=Path,
@@ -49,7 +56,7 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
 
 
 def _do_teach(args: argparse.Namespace) -> int:
-    from armreg_embedded.route import RouteStore
+    from armreg_embedded.route import RouteError, RouteStore
     from armreg_embedded.session import DataPaths
 
     store = RouteStore(DataPaths.under(args.data, args.log_dir).routes)
@@ -60,7 +67,7 @@ def _do_teach(args: argparse.Namespace) -> int:
                   f"{route.info.get('taught_by', '?')}")
         return 0
     if not args.name:
-        raise ValueError("--name is required")
+        raise RouteError("no route named: give --name NAME (or --list)")
     if args.import_csv is not None:
         route = store.import_csv(args.import_csv, args.name)
         print(f"stored {args.name}: {route.duration:.2f} s, {len(route.t)} samples")
@@ -71,6 +78,10 @@ def _do_teach(args: argparse.Namespace) -> int:
         return 0
     with open_session(args) as session:
         if args.jog is not None:
+            problem = unknown_joints("--jog", (m.node_id for m in args.jog),
+                                     session.drives.nodes)
+            if problem is not None:
+                raise RouteError(problem)
             session.load_gains()  # jogging holds the joints with the designed loops
         route = session.teach(args.name, args.jog, args.max_duration)
         print(f"taught {route.name}: {route.duration:.2f} s, {len(route.t)} samples")
