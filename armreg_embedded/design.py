@@ -40,6 +40,7 @@ from numpy.typing import NDArray
 from scipy.optimize import brentq
 from scipy.signal import lfilter
 
+from armreg_embedded.defaults import DESIGN_B_MULTIPLIER, DESIGN_POT, DESIGN_TS
 from armreg_embedded.fit import JointModel
 from dbc.drive_law import (
     LoopGains,
@@ -47,13 +48,14 @@ from dbc.drive_law import (
     counts_per_rev_of,
     measured_angle,
 )
+from dbc.errors import ArmregError
 from dbc.joint_equation import JointEquation
 from dbc.parameters import DEFAULT_LOOP_HZ
 
 Array = NDArray[np.floating[Any]]
 
 
-class DesignError(ValueError):
+class DesignError(ArmregError, ValueError):
     """A spec that cannot be met for this joint; the message is a one-line reason."""
 
 
@@ -87,9 +89,9 @@ class DesignSpec:
         Largest D-term voltage step per encoder count allowed, as a fraction of ``v_limit``.
     """
 
-    pot: float = 0.05
-    ts: float = 0.12
-    b_multiplier: float = 10.0
+    pot: float = DESIGN_POT
+    ts: float = DESIGN_TS
+    b_multiplier: float = DESIGN_B_MULTIPLIER
     loop_hz: float = DEFAULT_LOOP_HZ
     v_limit: float = 48.0
     filter_ratio: float = 1.0

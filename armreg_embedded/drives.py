@@ -14,6 +14,7 @@ from collections.abc import Callable, Iterable
 from armreg_embedded.connection import Connection
 from armreg_embedded.cycle import HostCycle
 from dbc import protocol
+from dbc.errors import ArmregError
 from dbc.protocol import (
     DriveCommand,
     DriveMode,
@@ -32,7 +33,7 @@ MISSED_HEARTBEATS = 3
 ANSWER_TIMEOUT = 0.5
 
 
-class DriveError(RuntimeError):
+class DriveError(ArmregError, RuntimeError):
     """A drive did not answer, answered with an error, or does not speak our protocol."""
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from armreg_embedded.fit import JointModel
+from dbc.errors import ArmregError
 from dbc.typechecking import NodeId
 
 PROFILE_FORMAT = "armreg-profile"
@@ -32,7 +33,7 @@ GAIN_KEYS = ("loop_rate", "kp", "ki", "kd", "setpoint_weight_p", "setpoint_weigh
 GAIN_RECORDS = ("source", "spec", "verification", "provenance")
 
 
-class ProfileError(ValueError):
+class ProfileError(ArmregError, ValueError):
     """A profile file that cannot be used; the message is one line."""
 
 

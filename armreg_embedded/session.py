@@ -28,6 +28,7 @@ from armreg_embedded.route import Route, RouteStore
 from armreg_embedded.salvage import salvage_leftovers
 from armreg_embedded.session_log import SessionLog
 from armreg_embedded.supervisor import Supervisor, SupervisorState
+from dbc.errors import ArmregError
 from dbc.protocol import DriveCommand, FaultCode, PowerState
 from dbc.typechecking import NodeId, Seconds
 
@@ -35,7 +36,7 @@ from dbc.typechecking import NodeId, Seconds
 PHASE_TIMEOUT = 3600.0
 
 
-class PhaseError(RuntimeError):
+class PhaseError(ArmregError, RuntimeError):
     """A phase stopped before its end (drive fault, missed heartbeats, E-stop)."""
 
 

@@ -40,7 +40,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from armreg_embedded.log_tools import SessionLogFile, phases
+from armreg_embedded.logs.read import SessionLogFile, phases
 from armreg_embedded.phases.design import DesignRunner
 from armreg_embedded.phases.playback import PlaybackRunner
 from armreg_embedded.playback import PATH_TOLERANCE

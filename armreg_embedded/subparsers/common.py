@@ -1,16 +1,43 @@
-"""What the subcommands share: data and log folders, opening a session on the chosen bus."""
+"""What the subcommands share: data and log folders, opening a session on the chosen bus.
+
+Only argparse registration happens at import; the session and its stack load when one opens.
+"""
 
 from __future__ import annotations
 
 import argparse
-from collections.abc import Iterator
+import math
+from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from armreg_embedded.connection import BusSelection, open_connection
-from armreg_embedded.session import DataPaths, Session
+
+if TYPE_CHECKING:
+    from armreg_embedded.session import Session
 
 DEFAULT_DATA = Path("armreg-data")
+
+
+def positive_float(text: str) -> float:
+    """Parse a finite number > 0 (an argparse type: NaN or inf would disable a limit)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 < value < math.inf:
+        raise argparse.ArgumentTypeError(f"must be finite and > 0, got {text!r}")
+    return value
+
+
+def unknown_joints(option: str, named: Iterable[int], nodes: Sequence[int]) -> str | None:
+    """Return one line on the joints an option names that are not on the bus, or None."""
+    unknown = sorted(set(named) - set(nodes))
+    if not unknown:
+        return None
+    return (f"{option} names joint(s) {', '.join(map(str, unknown))}, not on the bus "
+            f"(joints {', '.join(map(str, nodes))})")
 
 
 def add_data_arguments(parser: argparse.ArgumentParser, default: Path = DEFAULT_DATA) -> None:
@@ -30,6 +57,8 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
 @contextmanager
 def open_session(args: argparse.Namespace) -> Iterator[Session]:
     """Open the bus and a started session on it; close both afterwards."""
+    from armreg_embedded.session import DataPaths, Session
+
     with open_connection(BusSelection.from_args(args)) as connection:
         session = Session(connection, DataPaths.under(args.data, args.log_dir), print)
         try:
