@@ -41,14 +41,13 @@ class LogHooks:
     def joint_state(self, node: NodeId, feedback: Feedback) -> None:
         """Log a joint's state at a feedback: angle, set-point last sent, error, voltage, …."""
         client = self._clients[node]
-        setpoint = client.setpoint.position if client.setpoint is not None else None
-        self._log.joint_state(feedback.t, {
-            "node_id": node, "position_deg": feedback.position, "setpoint_deg": setpoint,
-            "error_deg": None if setpoint is None else setpoint - feedback.position,
-            "velocity_dps": feedback.velocity, "voltage": feedback.voltage,
-            "saturated": feedback.saturated,
-            "power_state": client.state.name if client.state is not None else None,
-            "mode": client.mode.name if client.mode is not None else None})
+        setpoint, state, mode = client.setpoint, client.state, client.mode
+        # Fields, not a dict: the record is made by the log's writer (the hot path).
+        self._log.joint_fields(
+            feedback.t, node, feedback.position,
+            setpoint.position if setpoint is not None else None, feedback.velocity,
+            feedback.voltage, feedback.saturated, state.name if state is not None else None,
+            mode.name if mode is not None else None)
 
     def state_change(self, change: StateChange) -> None:
         """Log a supervisor state change and tell the operator."""

@@ -1,13 +1,14 @@
-"""Crash-safe MCAP logs written off the caller's thread: JSON channels, ``.active``, 1 s flushes.
+"""Crash-safe MCAP logs written by a process of their own: JSON channels, ``.active``, 1 s flushes.
 
 Both the supervisor's session log and the simulator's ground-truth log write through
 :class:`McapLog`, so they share one set of conventions: JSON schema encoding with a titled
 schema on every channel, log_time in nanoseconds since the Unix epoch, a flush at least once a
 wall-clock second, and a file that gets its final name only when it was closed cleanly.
 
-The caller (a control loop) only appends a small tuple to a bounded queue; a writer thread
-serialises what is not serialised yet, packs the MCAP records, compresses the chunks, flushes
-and finishes the file. The MCAP records are packed here (:class:`_ChunkWriter`) rather than
+The caller (a control loop) only appends a small tuple to a batch and hands batches over a
+pipe; a writer process serialises what is not serialised yet, packs the MCAP records,
+compresses the chunks, flushes and finishes the file, on the other core and never holding
+the caller's GIL. The MCAP records are packed here (:class:`_ChunkWriter`) rather than
 by ``mcap.writer.Writer``, whose per-message cost (a dataclass, a dozen calls and struct packs)
 was as large as the JSON encoding; the summary records are still mcap's own classes, and the
 files are read back by ``mcap.reader`` in the tests.
@@ -15,17 +16,25 @@ files are read back by ``mcap.reader`` in the tests.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import json
 import math
+import multiprocessing
+import multiprocessing.context
+import os
+import pickle
+import signal
 import struct
 import threading
 import time
+import weakref
 import zlib
 from collections import deque
 from collections.abc import Callable
+from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, NoReturn
 
 import orjson
 import zstandard
@@ -50,15 +59,16 @@ from mcap.records import (
 
 ACTIVE_SUFFIX = ".active"
 
-#: Longest wall-clock interval between flushes, s: a crash loses at most this much (plus what
-#: waits in the queue, normally under one POLL_INTERVAL).
+#: Longest wall-clock interval between the writer's flushes, s: a crash of the writer loses
+#: at most this much; a crash of the caller loses only the batch it had not handed over.
 FLUSH_INTERVAL = 1.0
-#: How often an idle writer thread looks at the queue and the flush clock, s. Short, because
-#: what it finds it encodes holding the GIL: a real-time caller waking meanwhile waits for it.
-POLL_INTERVAL = 0.005
-#: Items the queue holds before a producer has to wait: about 20 s of a session's traffic at
-#: the real rate (~4.6 k messages/s), a few MB of tuples.
-QUEUE_LIMIT = 100_000
+#: The caller hands its batch to the writer at least this often, s of wall time …
+SEND_INTERVAL = 0.02
+#: … or when it holds this many items: one hand-over (a pickle and a pipe write) costs the
+#: caller ~1 µs per item, a few tens of µs a cycle in real time.
+BATCH_ITEMS = 512
+#: A hand-over that took longer than this, s, waited for a writer that fell behind.
+STALL = 0.001
 #: Uncompressed chunk size, bytes, at which a chunk is finished before the next flush.
 CHUNK_SIZE = 1024 * 1024
 #: Chunk compression of new logs (``zstd``, ``lz4`` or ``none``) and the zstd level: level 1
@@ -66,8 +76,6 @@ CHUNK_SIZE = 1024 * 1024
 #: (tools/bench_mcap.py --compression; docs/log-format.md).
 COMPRESSION = "zstd"
 ZSTD_LEVEL = 1
-#: Items the writer handles between looks at the flush clock.
-_BATCH = 2048
 
 _MAGIC = b"\x89MCAP0\r\n"
 #: A message record's opcode, body length, channel id, sequence, log time, publish time.
@@ -77,7 +85,7 @@ _ORJSON_OPTIONS = orjson.OPT_NON_STR_KEYS
 
 
 class LogWriteError(RuntimeError):
-    """The writer thread could not write the log (disk full, I/O error); it is incomplete.
+    """The writer could not write the log (disk full, I/O error); it is incomplete.
 
     Raised by every call after the failure, and by :meth:`McapLog.close`; the ``.active``
     file keeps what was flushed before and can be salvaged.
@@ -319,17 +327,21 @@ Item = tuple[int, float, float | None, Callable[..., Any] | None, Any]
 
 
 class McapLog:
-    """An MCAP file being written by a background thread.
+    """An MCAP file being written by a writer process of its own.
 
-    Every call returns after appending to a bounded queue; serialisation of deferred
-    payloads, record packing, compression, flushing (every :data:`FLUSH_INTERVAL` of wall
-    time) and finishing run on the writer thread. Messages land in the file in call order.
+    Every call appends a small tuple to a batch on the caller's side; the batch goes to the
+    writer process every :data:`SEND_INTERVAL` of wall time or :data:`BATCH_ITEMS` items,
+    whichever comes first. Serialisation of deferred payloads, record packing, compression,
+    flushing (every :data:`FLUSH_INTERVAL` of wall time) and finishing run there, on the
+    other core and outside the caller's GIL: a control loop never waits for them. Messages
+    land in the file in call order.
 
-    When the writer falls behind by :data:`QUEUE_LIMIT` items the caller waits (polling each
-    ms) until the queue is half empty: a machine's log must not lose messages silently, and a
-    virtual-time run must never drop any; the waits are counted in :attr:`stalls` and
-    :attr:`stalled_s`. A failure of the writer (disk full) is raised as
-    :class:`LogWriteError` by the next call and by :meth:`close`.
+    The pipe to the writer is the only queue: when the writer falls behind by what the pipe
+    holds, the caller's next hand-over waits for it (counted in :attr:`stalls` and
+    :attr:`stalled_s`). A machine's log must not lose messages silently, and a virtual-time
+    run must never drop any. A failure of the writer (disk full) is raised as
+    :class:`LogWriteError` by the next hand-over and by :meth:`close`. If the caller dies,
+    the writer still writes what it was handed and finishes the ``.active`` file.
 
     Parameters
     ----------
@@ -339,43 +351,52 @@ class McapLog:
         Unix time, ns, that the caller's time 0 stands for; the wall clock now when None.
     profile : str
         MCAP profile string.
-    queue_limit : int
-        Items queued before a caller waits.
     compression : str or None
         ``zstd``, ``lz4`` or ``none``; :data:`COMPRESSION` when None.
     chunk_size : int
         Uncompressed bytes at which a chunk is finished before the next flush.
+
+    Raises
+    ------
+    OSError
+        If the writer cannot create the file.
     """
 
     def __init__(self, path: Path, time_origin_ns: int | None = None, profile: str = "",
-                 queue_limit: int = QUEUE_LIMIT, compression: str | None = None,
-                 chunk_size: int = CHUNK_SIZE) -> None:
+                 compression: str | None = None, chunk_size: int = CHUNK_SIZE) -> None:
         self.path = path
         self.active_path = path.with_name(path.name + ACTIVE_SUFFIX)
         path.parent.mkdir(parents=True, exist_ok=True)
         self.time_origin_ns = time.time_ns() if time_origin_ns is None else time_origin_ns
-        self._stream: IO[bytes] = open(self.active_path, "wb")  # noqa: SIM115 - closed by the writer
-        self._file = _ChunkWriter(self._stream, profile, "armreg", chunk_size=chunk_size,
-                                  compression=compression or COMPRESSION)
+        context = _writer_context()
+        self._pipe, theirs = context.Pipe()
+        self._writer = context.Process(
+            target=_write_log, name=f"mcap-writer {path.name}",
+            args=(theirs, self.active_path, profile, compression or COMPRESSION, chunk_size,
+                  self.time_origin_ns))
+        self._writer.start()
+        theirs.close()
+        #: The writer process's id.
+        self.writer_pid = int(self._writer.pid or 0)
+        try:
+            opened = self._pipe.recv()
+        except EOFError:
+            opened = f"the writer process ended at start (exit {self._writer.exitcode})"
+        if opened is not None:
+            self._writer.join()
+            raise OSError(f"cannot write {self.active_path}: {opened}")
         self._channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self._register = threading.Lock()
-        self._queue: deque[Item] = deque()
-        self._limit = queue_limit
-        self._failure: BaseException | None = None
-        self._closing = False
+        self._hand_over = threading.Lock()
+        self._batch: deque[Item] = deque()
+        self._due = time.monotonic() + SEND_INTERVAL
+        self._failure: str | None = None
         self._closed = False
-        # _wake: close() or a held-up caller wakes an idle writer; _room: the writer tells a
-        # held-up caller it has made progress.
-        self._wake = threading.Event()
-        self._room = threading.Event()
-        self._stalled = False
-        #: Times a caller had to wait for the writer, and for how long in all, s.
+        #: Times a hand-over had to wait for the writer, and for how long in all, s.
         self.stalls = 0
         self.stalled_s = 0.0
-        self._thread = threading.Thread(target=self._run, name=f"mcap-writer {path.name}",
-                                        daemon=True)
-        self._thread.start()
+        _open_logs.add(self)
 
     # -- the caller's side -------------------------------------------------------------------
 
@@ -423,18 +444,19 @@ class McapLog:
         ValueError
             If the message holds a NaN or an infinity (nothing is logged).
         LogWriteError
-            If the writer thread has failed.
+            If the writer has failed, or the log is closed.
         """
         self._put((self.channel(topic, schema), seconds, publish_seconds, None,
                    encode_json(message)))
 
     def write_deferred(self, channel_id: int, seconds: float, publish_seconds: float | None,
                        encode: Callable[[Any], bytes], payload: Any) -> None:
-        """Queue a message whose JSON the writer thread makes: ``encode(payload)``.
+        """Queue a message whose JSON the writer process makes: ``encode(payload)``.
 
         For the hot paths (raw frames): the caller passes immutable primitives, so nothing
-        but a tuple is built on its thread. ``encode`` must not raise for a valid payload;
-        if it does, the log fails as on an I/O error.
+        but a tuple is built on its side. ``encode`` is a module-level function (it is sent
+        by name) and must not raise for a valid payload; if it does, the log fails as on an
+        I/O error.
 
         Parameters
         ----------
@@ -443,17 +465,15 @@ class McapLog:
         seconds, publish_seconds : float, float or None
             Log and publish time, s on the caller's clock (publish None: the log time).
         encode : callable
-            Payload to JSON bytes, run on the writer thread.
+            Payload to JSON bytes, run by the writer.
         payload : object
-            Immutable (a tuple of numbers, strings, bytes).
+            Picklable and immutable (a tuple of numbers, strings, bytes).
         """
         # _put, inlined: this is the call a control loop makes most.
-        if self._failure is not None or self._closing:
-            self._raise_unusable()
-        queue = self._queue
-        queue.append((channel_id, seconds, publish_seconds, encode, payload))
-        if len(queue) >= self._limit:
-            self._wait_for_room()
+        batch = self._batch
+        batch.append((channel_id, seconds, publish_seconds, encode, payload))
+        if len(batch) >= BATCH_ITEMS or time.monotonic() >= self._due:
+            self._send()
 
     def metadata(self, name: str, values: dict[str, str]) -> None:
         """Write a metadata record."""
@@ -465,49 +485,86 @@ class McapLog:
         self._put((0, 0.0, None, _add_attachment, (now, now, name, media_type, bytes(data))))
 
     def _put(self, item: Item) -> None:
-        if self._failure is not None or self._closing:
+        if self._closed:
             self._raise_unusable()
-        queue = self._queue
-        queue.append(item)
-        if len(queue) >= self._limit:
-            self._wait_for_room()
+        batch = self._batch
+        batch.append(item)
+        if len(batch) >= BATCH_ITEMS or time.monotonic() >= self._due:
+            self._send()
 
-    def _wait_for_room(self) -> None:
-        """Wait until the writer has emptied half the queue (or has failed)."""
-        started = time.monotonic()
-        self.stalls += 1
-        self._stalled = True
-        while len(self._queue) > self._limit // 2 and self._failure is None:
-            self._room.clear()
-            self._wake.set()  # the writer may be idling between polls
-            self._room.wait(POLL_INTERVAL)
-        self._stalled = False
-        self.stalled_s += time.monotonic() - started
-        if self._failure is not None:
-            self._raise_unusable()
+    def _send(self, closing: bool = False) -> None:
+        """Hand the batch to the writer (and, closing, the end of the log)."""
+        with self._hand_over:
+            if self._closed and not closing:
+                self._raise_unusable()
+            self._due = time.monotonic() + SEND_INTERVAL
+            if self._failure is None and self._pipe.poll():
+                self._failure = self._pipe.recv()  # the writer failed and said why
+            if self._failure is not None:
+                self._raise_unusable()
+            batch, pop = self._batch, self._batch.popleft
+            items = [pop() for _ in range(len(batch))]
+            started = time.monotonic()
+            try:
+                if items:
+                    self._pipe.send_bytes(pickle.dumps(items, pickle.HIGHEST_PROTOCOL))
+                if closing:
+                    self._pipe.send_bytes(b"")
+            except OSError as exc:  # the writer ended: it said why, or died
+                self._failure = self._last_word(f"the writer process ended: {exc}")
+                self._raise_unusable()
+            blocked = time.monotonic() - started
+            if blocked > STALL:
+                self.stalls += 1
+                self.stalled_s += blocked
 
-    def _raise_unusable(self) -> None:
+    def _last_word(self, otherwise: str) -> str:
+        """Return why the writer ended, as it said it before it did, or ``otherwise``."""
+        with contextlib.suppress(EOFError, OSError):
+            if self._pipe.poll():
+                said = self._pipe.recv()
+                if said is not None:
+                    return str(said)
+        return otherwise
+
+    def _raise_unusable(self) -> NoReturn:
         if self._failure is not None:
-            raise LogWriteError(f"{self.active_path} could not be written: "
-                                f"{self._failure}") from self._failure
+            raise LogWriteError(f"{self.active_path} could not be written: {self._failure}")
         raise LogWriteError(f"{self.path} is closed")
 
     def close(self) -> Path:
-        """Drain the queue, finish the file and give it its final name; return that path.
+        """Hand over the rest, finish the file and give it its final name; return that path.
 
         Idempotent. Raises :class:`LogWriteError` (every time) if the writer failed; the
         ``.active`` file then keeps what was flushed and can be salvaged.
         """
         if not self._closed:
             self._closed = True
-            self._closing = True
-            self._wake.set()
-            self._thread.join()
+            _open_logs.discard(self)
+            with contextlib.suppress(LogWriteError):  # the failure is raised below
+                self._send(closing=True)
+            if self._failure is None:
+                try:
+                    self._failure = self._pipe.recv()  # None: finished
+                except EOFError:
+                    self._failure = "the writer process ended before finishing the file"
+                except OSError as exc:
+                    self._failure = f"the writer process is gone: {exc}"
+            self._pipe.close()
+            self._writer.join()
             if self._failure is None:
                 self.active_path.replace(self.path)
         if self._failure is not None:
             self._raise_unusable()
         return self.path
+
+    def abandon(self) -> None:
+        """Let the writer finish the ``.active`` file without a final name (process exit)."""
+        if not self._closed:
+            self._closed = True
+            with contextlib.suppress(LogWriteError):
+                self._send()
+            self._pipe.close()
 
     def __enter__(self) -> McapLog:
         return self
@@ -515,43 +572,83 @@ class McapLog:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    # -- the writer thread -------------------------------------------------------------------
 
-    def _run(self) -> None:
-        queue, file, origin = self._queue, self._file, self.time_origin_ns
-        add, pop = file.add_message, queue.popleft
-        last_flush = time.monotonic()
-        try:
-            while True:
-                for _ in range(min(len(queue), _BATCH)):
-                    channel_id, seconds, publish, encode, payload = pop()
+#: Logs not closed yet: a process that exits without closing one hands over what it has and
+#: lets the writer finish the ``.active`` file (salvageable), instead of leaving the writer
+#: waiting for a caller that is gone while the interpreter waits for the writer.
+_open_logs: weakref.WeakSet[McapLog] = weakref.WeakSet()
+
+
+@atexit.register
+def _abandon_open_logs() -> None:
+    for log in list(_open_logs):
+        log.abandon()
+
+
+def _writer_context() -> multiprocessing.context.ForkContext:
+    # A fork: the writer starts in milliseconds with every encoder's module already imported,
+    # and runs nothing of the caller's but the loop below (no import, no lock the caller's
+    # other threads might hold), leaving through os._exit.
+    context = multiprocessing.get_context("fork")
+    assert isinstance(context, multiprocessing.context.ForkContext)
+    return context
+
+
+def _write_log(pipe: Connection, path: Path, profile: str, compression: str, chunk_size: int,
+               origin: int) -> None:
+    """Write one log from the batches a caller hands over (the writer process's body)."""
+    # Ctrl-C is the caller's to handle: it closes the log, and the writer finishes it.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # The caller's bus sockets and files are not the writer's to keep open.
+    keep = pipe.fileno()
+    os.closerange(3, keep)
+    os.closerange(keep + 1, os.sysconf("SC_OPEN_MAX"))
+    # A real-time caller's priority is the control loop's, not its log's.
+    with contextlib.suppress(OSError):
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.nice(5)
+    try:
+        stream = open(path, "wb")  # noqa: SIM115 - closed below
+        file = _ChunkWriter(stream, profile, "armreg", chunk_size=chunk_size,
+                            compression=compression)
+    except (OSError, ValueError) as exc:
+        pipe.send(str(exc))
+        return
+    pipe.send(None)
+    add = file.add_message
+    last_flush = time.monotonic()
+    try:
+        while True:
+            if pipe.poll(max(0.0, last_flush + FLUSH_INTERVAL - time.monotonic())):
+                try:
+                    data = pipe.recv_bytes()
+                except EOFError:  # the caller is gone: finish what it handed over
+                    data = b""
+                if not data:
+                    break
+                for channel_id, seconds, publish, encode, payload in pickle.loads(data):
                     if channel_id == 0:
-                        assert encode is not None
                         encode(file, payload)
                         continue
                     log_time = origin + round(seconds * 1e9)
                     add(channel_id, log_time, log_time if publish is None
                         else origin + round(publish * 1e9),
                         payload if encode is None else encode(payload))
-                if self._stalled:
-                    self._room.set()
-                now = time.monotonic()
-                if now - last_flush >= FLUSH_INTERVAL:
-                    file.flush()
-                    last_flush = now
-                if not queue:
-                    if self._closing:
-                        break
-                    self._wake.wait(POLL_INTERVAL)
-                    self._wake.clear()
-            file.finish()
-            self._stream.close()
-        except BaseException as exc:  # any failure must reach the caller
-            self._failure = exc
-            queue.clear()  # nothing more can be written; free the memory and any waiter
-            self._room.set()
-            with contextlib.suppress(OSError):  # the error that matters is the first one
-                self._stream.close()
+            now = time.monotonic()
+            if now - last_flush >= FLUSH_INTERVAL:
+                file.flush()
+                last_flush = now
+        file.finish()
+        stream.close()
+    except BaseException as exc:  # any failure must reach the caller
+        with contextlib.suppress(OSError):  # the error that matters is the first one
+            stream.close()
+        with contextlib.suppress(OSError):
+            pipe.send(f"{exc}")
+        return
+    with contextlib.suppress(OSError):  # a caller that died is not there to hear it
+        pipe.send(None)
 
 
 def _add_schema(file: _ChunkWriter, args: tuple[int, str, bytes]) -> None:

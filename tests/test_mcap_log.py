@@ -1,4 +1,4 @@
-"""The MCAP writer thread: order, read-back, close, failures, back-pressure, a killed writer."""
+"""The MCAP writer process: order, read-back, close, failures, back-pressure, a killed caller."""
 
 from __future__ import annotations
 
@@ -138,12 +138,15 @@ def test_encode_json_reads_back_like_json() -> None:
 
 def test_a_writer_that_falls_behind_holds_up_the_caller_but_loses_nothing(
         tmp_path: Path) -> None:
-    log = McapLog(tmp_path / "x.mcap", time_origin_ns=0, queue_limit=4)
+    log = McapLog(tmp_path / "x.mcap", time_origin_ns=0)
+    # The writer held for 0.3 s: 10 MB of messages cannot wait in the pipe meanwhile.
+    os.kill(log.writer_pid, signal.SIGSTOP)
+    threading.Timer(0.3, os.kill, (log.writer_pid, signal.SIGCONT)).start()
     payloads = [{"i": i, "text": "y" * 500} for i in range(20000)]
     for i, payload in enumerate(payloads):
         log.write("/t", SCHEMA, i * 1e-3, payload)
     log.close()
-    assert log.stalls > 0 and log.stalled_s > 0.0
+    assert log.stalls > 0 and log.stalled_s >= 0.2
     assert [m[3] for m in _read(tmp_path / "x.mcap")] == payloads
 
 
