@@ -11,6 +11,7 @@ along the path, watches the path tolerance and reports the tracking errors.
 from __future__ import annotations
 
 import enum
+import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -92,11 +93,36 @@ class Trajectory:
 
     def sample(self, tau: float) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Return q, v, acc at trajectory time tau (linear between grid points)."""
-        tau = min(max(tau, 0.0), self.duration)
-        k = min(int(tau / (self.t[1] - self.t[0])), len(self.t) - 2)
-        w = (tau - self.t[k]) / (self.t[k + 1] - self.t[k])
+        k, w = self._cell(tau)
         return tuple(arr[k] + w * (arr[k + 1] - arr[k])
                      for arr in (self.q, self.v, self.acc))
+
+    def sample_joint(self, tau: float, joint: int) -> tuple[float, float, float]:
+        """Return q, v, acc of one joint (column) at trajectory time tau, as `sample` does.
+
+        In plain floats: the playback asks this for every joint every cycle.
+        """
+        k, w = self._cell(tau)
+        rows = self._rows
+        (q0, v0, a0), (q1, v1, a1) = rows[k][joint], rows[k + 1][joint]
+        return q0 + w * (q1 - q0), v0 + w * (v1 - v0), a0 + w * (a1 - a0)
+
+    def _cell(self, tau: float) -> tuple[int, float]:
+        """Return the grid interval of tau and the weight of its end."""
+        t = self._grid
+        tau = min(max(tau, 0.0), t[-1])
+        k = min(int(tau / (t[1] - t[0])), len(t) - 2)
+        return k, (tau - t[k]) / (t[k + 1] - t[k])
+
+    @functools.cached_property
+    def _grid(self) -> list[float]:
+        return [float(x) for x in self.t]
+
+    @functools.cached_property
+    def _rows(self) -> list[list[tuple[float, float, float]]]:
+        # Per grid point, per joint: (q, v, acc) as floats.
+        return [list(zip(q, v, a, strict=True)) for q, v, a in
+                zip(self.q.tolist(), self.v.tolist(), self.acc.tolist(), strict=True)]
 
 
 def _odd(n: int) -> int:
@@ -342,16 +368,14 @@ class Playback:
             # from then on the drive runs on with the set-point's velocity.
             rate = self._clock.rate
             arrival = tau + rate * (k + 1) * FRAME_TIME
-            q, v, _ = move.sample(arrival)
-            speed = rate * float(v[k])
+            q, v, _ = move.sample_joint(arrival, k)
             voltage = 0.0
             if self.models is not None:
                 # The drive holds the feed-forward until the next set-point and applies it
                 # tick by tick: it is right for the middle of that time, not its start.
-                _, v_ff, acc_ff = move.sample(arrival + rate * self.feedforward_lead)
-                voltage = feedforward(self.models[node], rate * float(v_ff[k]),
-                                      rate**2 * float(acc_ff[k]))
-            setpoints[node] = SetPoint(float(q[k]), speed, voltage)
+                _, v_ff, acc_ff = move.sample_joint(arrival + rate * self.feedforward_lead, k)
+                voltage = feedforward(self.models[node], rate * v_ff, rate**2 * acc_ff)
+            setpoints[node] = SetPoint(q, rate * v, voltage)
         return setpoints
 
     def _next_stage(self, now: float) -> None:
@@ -386,9 +410,9 @@ class Playback:
         stage, tau = self._stage_at(t)
         move = self._moves.get(stage)
         column = self.nodes.index(node)
-        reference = (move.sample(tau)[0] if move is not None
-                     else self.trajectory.sample(self.trajectory.duration)[0])[column]
-        error = feedback.position - float(reference)
+        reference = (move if move is not None else self.trajectory).sample_joint(
+            tau if move is not None else self.trajectory.duration, column)[0]
+        error = feedback.position - reference
         if abs(error) > self.tolerance:
             raise PlaybackError(f"joint {node} is {error:+.2f} deg off its path during the "
                                 f"{stage.value} (tolerance {self.tolerance:g} deg)")
@@ -397,15 +421,15 @@ class Playback:
         if stage is Stage.ROUTE:
             samples = self._samples[node]
             route_time = self.route.t[0] + tau / self.trajectory.scale
-            taught = float(self.route.at(route_time)[0, column])
+            taught = self.route.angle_at(route_time, column)
             samples.t.append(t)
             samples.y.append(feedback.position)
-            samples.ref.append(float(reference))
+            samples.ref.append(reference)
             samples.taught.append(taught)
             samples.route_t.append(route_time)
         elif stage is Stage.SETTLE:
             self._check_settled(t)
-        return TrackingSample(t, stage.value, feedback.position, float(reference), taught)
+        return TrackingSample(t, stage.value, feedback.position, reference, taught)
 
     def _check_settled(self, t: float) -> None:
         close = len(self._last) == len(self.nodes) and max(self._last.values()) < SETTLE_BAND

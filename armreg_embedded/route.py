@@ -8,7 +8,9 @@ gets a one-line :class:`RouteError` and leaves the store as it was.
 
 from __future__ import annotations
 
+import bisect
 import csv
+import functools
 import io
 import json
 import math
@@ -69,6 +71,29 @@ class Route:
     def duration(self) -> float:
         """Length of the route, s."""
         return float(self.t[-1] - self.t[0])
+
+    def angle_at(self, t: float, joint: int) -> float:
+        """Return one joint's angle at time t, deg, as :meth:`at` does, in plain floats.
+
+        For a playback, which asks it for every feedback sample.
+        """
+        times = self._times
+        if t <= times[0]:
+            return self._columns[joint][0]
+        if t >= times[-1]:
+            return self._columns[joint][-1]
+        k = bisect.bisect_right(times, t) - 1
+        column = self._columns[joint]
+        w = (t - times[k]) / (times[k + 1] - times[k])
+        return column[k] + w * (column[k + 1] - column[k])
+
+    @functools.cached_property
+    def _times(self) -> list[float]:
+        return [float(x) for x in self.t]
+
+    @functools.cached_property
+    def _columns(self) -> list[list[float]]:
+        return [[float(x) for x in self.q[:, j]] for j in range(3)]
 
     def at(self, t: float | NDArray[np.float64]) -> NDArray[np.float64]:
         """Return the route's angles at time(s) t, linearly interpolated, held at the ends."""

@@ -437,6 +437,7 @@ def cycle_time(kind: str, node_id: NodeId | None = None) -> Seconds | None:
     return ms / 1000.0 if ms else None
 
 
+@functools.cache
 def _kind_info(kind: str) -> _MessageInfo:
     """Return a message kind's info: the broadcast, or node 1's (all nodes share layouts)."""
     return _info(kind, drive_nodes()[0] if (kind, None) not in _catalogue()[0] else None)
@@ -455,6 +456,7 @@ def within_range(kind: str, signal: str, value: float) -> float:
     return min(max(value, lo), hi)
 
 
+@functools.cache
 def drive_nodes() -> tuple[NodeId, ...]:
     """Return the drive node ids the DBC describes, ascending."""
     return tuple(sorted({n for (_, n) in _catalogue()[0] if n is not None}))

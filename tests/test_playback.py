@@ -15,7 +15,7 @@ from armreg_embedded.phases.design import DesignRunner, drive_gains
 from armreg_embedded.phases.identify import IdentifyRunner
 from armreg_embedded.phases.playback import PlaybackRunner
 from armreg_embedded.phases.teach import JogMove, TeachRunner
-from armreg_embedded.playback import Playback, PlaybackError
+from armreg_embedded.playback import Playback, PlaybackError, Trajectory
 from armreg_embedded.profile import IdentifiedModel, Profile
 from armreg_embedded.route import Route, RouteError, RouteStore
 from armreg_embedded.session import DataPaths, Session
@@ -199,3 +199,21 @@ def test_other_arms_play_a_taught_weld_seam_within_a_tenth_of_a_degree(
     for ours, bare in zip(with_ff.joints, without.joints, strict=True):
         assert ours.rms_taught_deg <= 0.1, (name, ours)
         assert ours.rms_taught_deg < bare.rms_taught_deg, (name, ours, bare)
+
+
+def test_per_joint_samples_equal_the_whole_arm_ones() -> None:
+    # The playback's per-joint fast paths must give what the array forms give.
+    rng = np.random.default_rng(7)
+    t = np.cumsum(rng.uniform(0.001, 0.01, 200))
+    route = Route("random", t, rng.normal(0.0, 30.0, (200, 3)))
+    grid = np.linspace(0.0, 1.0, 101)
+    trajectory = Trajectory(grid, *(rng.normal(0.0, 10.0, (101, 3)) for _ in range(3)))
+    for when in [t[0] - 1.0, *rng.uniform(t[0], t[-1], 50), t[5], t[-1] + 1.0]:
+        for joint in range(3):
+            assert route.angle_at(when, joint) == pytest.approx(route.at(when)[0, joint],
+                                                                abs=1e-12)
+    for tau in [-0.5, *rng.uniform(0.0, 1.0, 50), 0.5, 1.0, 2.0]:
+        whole = trajectory.sample(tau)
+        for joint in range(3):
+            assert trajectory.sample_joint(tau, joint) == pytest.approx(
+                tuple(float(part[joint]) for part in whole), abs=1e-12)
