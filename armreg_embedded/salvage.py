@@ -21,10 +21,9 @@ from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, DataEnd, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
-from mcap.writer import Writer
 
 from dbc.errors import ArmregError
-from dbc.mcap_log import ACTIVE_SUFFIX, FLUSH_INTERVAL
+from dbc.mcap_log import ACTIVE_SUFFIX, FLUSH_INTERVAL, McapFileWriter
 
 _MAGIC = b"\x89MCAP0\r\n"
 #: Every MCAP record starts with its opcode (1 byte) and the length of its body (8 bytes).
@@ -127,24 +126,24 @@ def _copy_records(source: IO[bytes], name: str, target: IO[bytes]) -> _Counts:
     header = next(records, None)
     if not isinstance(header, Header):
         raise LogError(f"{name} holds no complete MCAP header")
-    writer = Writer(target)
-    writer.start(profile=header.profile, library=header.library)
-    schema_ids: dict[int, int] = {}
-    channel_ids: dict[int, int] = {}
+    writer = McapFileWriter(target, header.profile, header.library)
+    schemas: set[int] = set()
+    channels: set[int] = set()
     counts = _Counts()
     for record in records:
-        if isinstance(record, Schema) and record.id not in schema_ids:
-            schema_ids[record.id] = writer.register_schema(record.name, record.encoding,
-                                                           record.data)
+        if isinstance(record, Schema) and record.id not in schemas:
+            writer.add_schema(record.id, record.name, record.data, record.encoding)
+            schemas.add(record.id)
             counts.schemas += 1
-        elif isinstance(record, Channel) and record.id not in channel_ids:
-            channel_ids[record.id] = writer.register_channel(
-                record.topic, record.message_encoding, schema_ids.get(record.schema_id, 0),
-                record.metadata)
+        elif isinstance(record, Channel) and record.id not in channels:
+            writer.add_channel(record.id, record.topic,
+                               record.schema_id if record.schema_id in schemas else 0,
+                               record.message_encoding, record.metadata)
+            channels.add(record.id)
             counts.channels += 1
-        elif isinstance(record, Message) and record.channel_id in channel_ids:
-            writer.add_message(channel_ids[record.channel_id], record.log_time, record.data,
-                               record.publish_time, record.sequence)
+        elif isinstance(record, Message) and record.channel_id in channels:
+            writer.add_message(record.channel_id, record.log_time, record.publish_time,
+                               record.data)
             counts.messages += 1
         elif isinstance(record, Metadata):
             writer.add_metadata(record.name, record.metadata)
@@ -153,7 +152,7 @@ def _copy_records(source: IO[bytes], name: str, target: IO[bytes]) -> _Counts:
             writer.add_attachment(record.create_time, record.log_time, record.name,
                                   record.media_type, record.data)
             counts.attachments += 1
-    writer.finish()  # type: ignore[no-untyped-call]  # mcap leaves it unannotated
+    writer.finish()
     return counts
 
 

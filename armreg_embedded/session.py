@@ -11,6 +11,7 @@ phases are runners over a session (``armreg_embedded.phases``), the guards' ques
 from __future__ import annotations
 
 import datetime
+import gc
 import json
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -127,6 +128,12 @@ class Session:
             self.drives.clients.items()})
         self.note("info", f"drives {list(self.drives.nodes)} found on "
                           f"{self.connection.description}")
+        # What is loaded by now (modules, the DBC, an arm model) lives as long as the session:
+        # kept out of the collector's full passes, which then scan only what the phases make
+        # instead of stalling the cycle for tens of ms. Garbage is collected first, so
+        # nothing dead is kept.
+        gc.collect()
+        gc.freeze()
 
     def close(self) -> Path:
         """Leave the drives disabled, finish the log (idempotent); return the log's path."""

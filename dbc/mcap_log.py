@@ -8,7 +8,7 @@ wall-clock second, and a file that gets its final name only when it was closed c
 The caller (a control loop) only appends a small tuple to a batch and hands batches over a
 pipe; a writer process serialises what is not serialised yet, packs the MCAP records,
 compresses the chunks, flushes and finishes the file, on the other core and never holding
-the caller's GIL. The MCAP records are packed here (:class:`_ChunkWriter`) rather than
+the caller's GIL. The MCAP records are packed here (:class:`McapFileWriter`) rather than
 by ``mcap.writer.Writer``, whose per-message cost (a dataclass, a dozen calls and struct packs)
 was as large as the JSON encoding; the summary records are still mcap's own classes, and the
 files are read back by ``mcap.reader`` in the tests.
@@ -95,10 +95,10 @@ class LogWriteError(RuntimeError):
 def encode_json(message: Any) -> bytes:
     """Return a message as compact JSON, refusing NaN and infinities as ``json`` does.
 
-    orjson writes a non-finite float as ``null``; a message that contains ``null`` at all is
-    therefore encoded again by ``json`` with ``allow_nan=False``, which raises ``ValueError``
-    for a NaN or infinity (and otherwise only costs time on messages with a null). Types
-    orjson does not take (numpy scalars, big integers) go through ``json`` too.
+    orjson writes a non-finite float as ``null``; a message whose JSON contains ``null`` at all
+    is therefore searched for one, and refused with ``ValueError`` as ``json`` with
+    ``allow_nan=False`` would. Types orjson does not take (numpy scalars, big integers) go
+    through ``json``.
 
     Raises
     ------
@@ -112,8 +112,21 @@ def encode_json(message: Any) -> bytes:
     except TypeError:
         return json.dumps(message, allow_nan=False, separators=(",", ":")).encode("utf-8")
     if b"null" in data:
-        json.dumps(message, allow_nan=False)
+        _refuse_non_finite(message)
     return data
+
+
+def _refuse_non_finite(value: Any) -> None:
+    """Raise ``ValueError`` for a NaN or infinity anywhere in a message, as ``json`` would."""
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            finite(value)
+    elif isinstance(value, dict):
+        for item in value.values():
+            _refuse_non_finite(item)
+    elif isinstance(value, list | tuple):
+        for item in value:
+            _refuse_non_finite(item)
 
 
 def _record_bytes(*records: McapRecord) -> bytes:
@@ -123,8 +136,10 @@ def _record_bytes(*records: McapRecord) -> bytes:
     return bytes(builder.end())  # type: ignore[no-untyped-call]  # mcap leaves it unannotated
 
 
-class _ChunkWriter:
-    """One MCAP file: chunked, zstd-compressed, indexed, with a summary (writer thread only).
+class McapFileWriter:
+    """One MCAP file: chunked, zstd-compressed, indexed, with a summary.
+
+    What the log's writer process writes with, and what a salvage rewrites a leftover with.
 
     The layout is what ``mcap.writer.Writer`` writes: schemas and channels inside the chunk of
     their first message, a message index per channel after each chunk, metadata and
@@ -172,16 +187,19 @@ class _ChunkWriter:
     def _write(self, data: bytes) -> None:
         self._stream.write(data)
 
-    def add_schema(self, schema_id: int, name: str, data: bytes) -> None:
-        """Add a JSON schema (its record goes into the current chunk)."""
-        schema = Schema(id=schema_id, name=name, encoding="jsonschema", data=data)
+    def add_schema(self, schema_id: int, name: str, data: bytes,
+                   encoding: str = "jsonschema") -> None:
+        """Add a schema, JSON by default (its record goes into the current chunk)."""
+        schema = Schema(id=schema_id, name=name, encoding=encoding, data=data)
         self._schemas.append(schema)
         self._add_to_chunk(_record_bytes(schema))
 
-    def add_channel(self, channel_id: int, topic: str, schema_id: int) -> None:
-        """Add a JSON channel (its record goes into the current chunk)."""
-        channel = Channel(id=channel_id, topic=topic, message_encoding="json",
-                          schema_id=schema_id, metadata={})
+    def add_channel(self, channel_id: int, topic: str, schema_id: int,
+                    message_encoding: str = "json",
+                    metadata: dict[str, str] | None = None) -> None:
+        """Add a channel, JSON by default (its record goes into the current chunk)."""
+        channel = Channel(id=channel_id, topic=topic, message_encoding=message_encoding,
+                          schema_id=schema_id, metadata=metadata or {})
         self._channels.append(channel)
         self._add_to_chunk(_record_bytes(channel))
 
@@ -610,7 +628,7 @@ def _write_log(pipe: Connection, path: Path, profile: str, compression: str, chu
         os.nice(5)
     try:
         stream = open(path, "wb")  # noqa: SIM115 - closed below
-        file = _ChunkWriter(stream, profile, "armreg", chunk_size=chunk_size,
+        file = McapFileWriter(stream, profile, "armreg", chunk_size=chunk_size,
                             compression=compression)
     except (OSError, ValueError) as exc:
         pipe.send(str(exc))
@@ -651,19 +669,19 @@ def _write_log(pipe: Connection, path: Path, profile: str, compression: str, chu
         pipe.send(None)
 
 
-def _add_schema(file: _ChunkWriter, args: tuple[int, str, bytes]) -> None:
+def _add_schema(file: McapFileWriter, args: tuple[int, str, bytes]) -> None:
     file.add_schema(*args)
 
 
-def _add_channel(file: _ChunkWriter, args: tuple[int, str, int]) -> None:
+def _add_channel(file: McapFileWriter, args: tuple[int, str, int]) -> None:
     file.add_channel(*args)
 
 
-def _add_metadata(file: _ChunkWriter, args: tuple[str, dict[str, str]]) -> None:
+def _add_metadata(file: McapFileWriter, args: tuple[str, dict[str, str]]) -> None:
     file.add_metadata(*args)
 
 
-def _add_attachment(file: _ChunkWriter, args: tuple[int, int, str, str, bytes]) -> None:
+def _add_attachment(file: McapFileWriter, args: tuple[int, int, str, str, bytes]) -> None:
     file.add_attachment(*args)
 
 
@@ -674,5 +692,5 @@ def finite(value: float) -> float:
     return value
 
 
-__all__ = ["ACTIVE_SUFFIX", "FLUSH_INTERVAL", "LogWriteError", "McapLog", "encode_json",
-           "finite"]
+__all__ = ["ACTIVE_SUFFIX", "FLUSH_INTERVAL", "LogWriteError", "McapFileWriter", "McapLog",
+           "encode_json", "finite"]

@@ -110,17 +110,21 @@ def test_the_demo_log_reads_back_and_validates(demo: Demo) -> None:
     checked: dict[str, int] = {}
     with Path(str(demo.result["log"])).open("rb") as stream:
         reader = make_reader(stream)
-        validators = {}
-        for schema, channel, message in reader.iter_messages():
-            if checked.get(channel.topic, 0) >= 300:  # every channel, the first 300 messages
-                continue
-            if channel.topic not in validators:
-                assert channel.message_encoding == "json" and schema is not None
-                parsed = json.loads(schema.data)
-                assert schema.encoding == "jsonschema" and parsed["title"] == schema.name
-                validators[channel.topic] = jsonschema.Draft202012Validator(parsed)
-            validators[channel.topic].validate(json.loads(message.data))
-            checked[channel.topic] = checked.get(channel.topic, 0) + 1
+        summary = reader.get_summary()
+        assert summary is not None
+        for channel in summary.channels.values():
+            schema = summary.schemas[channel.schema_id]
+            assert channel.message_encoding == "json"
+            parsed = json.loads(schema.data)
+            assert schema.encoding == "jsonschema" and parsed["title"] == schema.name
+            validator = jsonschema.Draft202012Validator(parsed)
+            # Every channel, its first 300 messages: read through the chunk index, so a
+            # rare channel does not cost a pass over the whole log.
+            for _, _, message in reader.iter_messages(topics=[channel.topic]):
+                validator.validate(json.loads(message.data))
+                checked[channel.topic] = checked.get(channel.topic, 0) + 1
+                if checked[channel.topic] >= 300:
+                    break
         names = {m.name for m in reader.iter_metadata()}
     assert {"/can/rx", "/can/tx", "/supervisor/state", "/joint/1/state", "/identify/step",
             "/identify/fit", "/design", "/teach/route", "/playback/tracking",

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import can
+import fastjsonschema  # type: ignore[import-untyped]
 import jsonschema  # type: ignore[import-untyped]
 import numpy as np
 import pytest
@@ -115,13 +116,13 @@ def test_every_message_validates_against_its_channels_titled_schema(
             document = json.loads(schema.data)
             assert schema.encoding == "jsonschema"
             assert document["title"] == schema.name, schema.name
-            cls = jsonschema.validators.validator_for(document)
-            cls.check_schema(document)
-            validators[schema.id] = cls(document)
+            jsonschema.validators.validator_for(document).check_schema(document)
+            # The schema compiled to code: every message of the log is checked, fast.
+            validators[schema.id] = fastjsonschema.compile(document)
         counts: dict[str, int] = {}
         for used, channel, message in reader.iter_messages(log_time_order=False):
             assert used is not None and channel.message_encoding == "json"
-            validators[used.id].validate(json.loads(message.data))
+            validators[used.id](json.loads(message.data))
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
         metadata = {m.name: m.metadata for m in reader.iter_metadata()}
         attachments = {a.name: a.data for a in reader.iter_attachments()}

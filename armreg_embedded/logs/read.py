@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import json
 import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+import orjson
 from mcap.exceptions import InvalidMagic, McapError
 from mcap.reader import McapReader, make_reader
 from mcap.records import Attachment, Metadata
@@ -178,8 +178,8 @@ class SessionLogFile:
                 topics=None if topics is None else list(topics), starting_at=start,
                 ending_before=end, log_time_order=in_time_order):
             try:
-                data = json.loads(message.data)
-            except ValueError:  # JSONDecodeError and UnicodeDecodeError
+                data = orjson.loads(message.data)
+            except ValueError:  # orjson.JSONDecodeError, not JSON or not UTF-8
                 raise LogError(f"{self.path}: a message on {channel.topic} is not JSON "
                                f"(channel encoding {channel.message_encoding!r})") from None
             yield Logged(channel.topic, message.log_time, message.publish_time, data)
