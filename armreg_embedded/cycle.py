@@ -49,6 +49,11 @@ BURST_GAP = 5e-6
 #: wait for each other on the bus; the host's burst (0.54 ms) ends before the next feedback.
 CYCLE_PHASE = 0.0009
 
+#: Share of a feedback burst's phase error the cycle corrects at each burst: the cycle follows
+#: the drives' clock (their drift) but not the jitter of when their frames arrive, which on a
+#: network bus (or drives in another process) would otherwise jitter the cycle with them.
+PHASE_GAIN = 0.1
+
 
 def first_tick_after(sent_at: float, tick_seen: float, loop_hz: float) -> float:
     """Return when a drive first acts on a frame the host sent at ``sent_at``, s.
@@ -253,6 +258,8 @@ class HostCycle:
         self._next_heartbeat = 0.0
         self._last_rx = -1.0
         self._burst_start = 0.0
+        self._anchor: Seconds | None = None  # when cycles fall, modulo the period
+        self._anchored_burst: Seconds | None = None
 
     # -- subscriptions -----------------------------------------------------------------------
 
@@ -314,8 +321,19 @@ class HostCycle:
             elif isinstance(result, Frame) and result.node_id in clients:
                 feedback = clients[result.node_id].digest(result, self._burst_start)
                 if feedback is not None:
+                    if self._burst_start != self._anchored_burst:
+                        self._anchored_burst = self._burst_start
+                        self._follow(self._burst_start + CYCLE_PHASE)
                     for feedback_hook in feedback_hooks:
                         feedback_hook(result.node_id, feedback)
+
+    def _follow(self, due: Seconds) -> None:
+        """Move the cycles' phase a share of the way to fall ``CYCLE_PHASE`` after a burst."""
+        if self._anchor is None:
+            self._anchor = due
+            return
+        half = 0.5 * self.period
+        self._anchor += PHASE_GAIN * ((due - self._anchor + half) % self.period - half)
 
     def transmit(self) -> None:
         """Send the commanded set-points the policy calls for, then the heartbeat when due."""
@@ -363,7 +381,8 @@ class HostCycle:
     def next_cycle_after(self, now: Seconds) -> Seconds:
         """Return when the next cycle is due after ``now``, s.
 
-        Cycles fall :data:`CYCLE_PHASE` after the drives' last feedback burst, every period.
+        Cycles fall :data:`CYCLE_PHASE` after the drives' feedback bursts, every period,
+        locked to them by :data:`PHASE_GAIN` (before the first feedback: from time 0).
         """
-        anchor = self._burst_start + CYCLE_PHASE
+        anchor = CYCLE_PHASE if self._anchor is None else self._anchor
         return anchor + math.ceil((now + 1e-9 - anchor) / self.period) * self.period

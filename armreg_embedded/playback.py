@@ -11,7 +11,6 @@ along the path, watches the path tolerance and reports the tracking errors.
 from __future__ import annotations
 
 import enum
-import functools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -85,6 +84,10 @@ class Trajectory:
     v: FloatArray
     acc: FloatArray
     scale: float = 1.0
+    # q, v and acc as lists (per grid point, per joint) of floats, and the grid times.
+    _lists: tuple[list[list[float]], list[list[float]], list[list[float]]] = field(
+        init=False, repr=False, compare=False)
+    _grid: list[float] = field(init=False, repr=False, compare=False)
 
     @property
     def duration(self) -> float:
@@ -103,9 +106,10 @@ class Trajectory:
         In plain floats: the playback asks this for every joint every cycle.
         """
         k, w = self._cell(tau)
-        rows = self._rows
-        (q0, v0, a0), (q1, v1, a1) = rows[k][joint], rows[k + 1][joint]
-        return q0 + w * (q1 - q0), v0 + w * (v1 - v0), a0 + w * (a1 - a0)
+        q, v, acc = self._lists
+        q0, v0, a0 = q[k][joint], v[k][joint], acc[k][joint]
+        return (q0 + w * (q[k + 1][joint] - q0), v0 + w * (v[k + 1][joint] - v0),
+                a0 + w * (acc[k + 1][joint] - a0))
 
     def _cell(self, tau: float) -> tuple[int, float]:
         """Return the grid interval of tau and the weight of its end."""
@@ -114,15 +118,12 @@ class Trajectory:
         k = min(int(tau / (t[1] - t[0])), len(t) - 2)
         return k, (tau - t[k]) / (t[k + 1] - t[k])
 
-    @functools.cached_property
-    def _grid(self) -> list[float]:
-        return [float(x) for x in self.t]
-
-    @functools.cached_property
-    def _rows(self) -> list[list[tuple[float, float, float]]]:
-        # Per grid point, per joint: (q, v, acc) as floats.
-        return [list(zip(q, v, a, strict=True)) for q, v, a in
-                zip(self.q.tolist(), self.v.tolist(), self.acc.tolist(), strict=True)]
+    def __post_init__(self) -> None:
+        # The grid in plain floats, made with the trajectory, before a playback runs on it:
+        # made at its first sample instead, it would cost one cycle tens of ms.
+        object.__setattr__(self, "_grid", self.t.tolist())
+        object.__setattr__(self, "_lists", (self.q.tolist(), self.v.tolist(),
+                                            self.acc.tolist()))
 
 
 def _odd(n: int) -> int:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import bisect
 import csv
-import functools
 import io
 import json
 import math
@@ -54,6 +53,8 @@ class Route:
     t: NDArray[np.float64]
     q: NDArray[np.float64]
     info: dict[str, Any] = field(default_factory=dict)
+    _times: list[float] = field(init=False, repr=False, compare=False)
+    _columns: list[list[float]] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         check_name(self.name)
@@ -66,6 +67,9 @@ class Route:
         if np.any(np.diff(self.t) <= 0):
             row = int(np.argmax(np.diff(self.t) <= 0)) + 2
             raise RouteError(f"route {self.name}: t must increase (sample {row})")
+        # Plain floats for angle_at, made now rather than in the first cycle that asks.
+        object.__setattr__(self, "_times", self.t.tolist())
+        object.__setattr__(self, "_columns", self.q.T.tolist())
 
     @property
     def duration(self) -> float:
@@ -86,14 +90,6 @@ class Route:
         column = self._columns[joint]
         w = (t - times[k]) / (times[k + 1] - times[k])
         return column[k] + w * (column[k + 1] - column[k])
-
-    @functools.cached_property
-    def _times(self) -> list[float]:
-        return [float(x) for x in self.t]
-
-    @functools.cached_property
-    def _columns(self) -> list[list[float]]:
-        return [[float(x) for x in self.q[:, j]] for j in range(3)]
 
     def at(self, t: float | NDArray[np.float64]) -> NDArray[np.float64]:
         """Return the route's angles at time(s) t, linearly interpolated, held at the ends."""

@@ -81,7 +81,7 @@ _MAGIC = b"\x89MCAP0\r\n"
 #: A message record's opcode, body length, channel id, sequence, log time, publish time.
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 _MESSAGE_FIXED = 2 + 4 + 8 + 8
-_ORJSON_OPTIONS = orjson.OPT_NON_STR_KEYS
+_ORJSON_OPTIONS = orjson.OPT_NON_STR_KEYS | orjson.OPT_SERIALIZE_NUMPY
 
 
 class LogWriteError(RuntimeError):
@@ -127,6 +127,8 @@ def _refuse_non_finite(value: Any) -> None:
     elif isinstance(value, list | tuple):
         for item in value:
             _refuse_non_finite(item)
+    elif hasattr(value, "tolist"):  # a numpy array or scalar, which orjson takes too
+        _refuse_non_finite(value.tolist())
 
 
 def _record_bytes(*records: McapRecord) -> bytes:
