@@ -115,6 +115,14 @@ class Session:
 
     def start(self) -> None:
         """Find the drives and check their protocol; read what the phases need."""
+        if not self.connection.simulated:
+            # What is loaded by now (modules, the DBC) lives as long as the session: kept out
+            # of the collector's full passes, which then scan only what the phases make
+            # instead of stalling a real-time cycle for tens of ms. Garbage is collected
+            # first, so nothing dead is kept; and before the first frame, which starts the
+            # drives' watchdog. (Virtual time has no deadline to miss.)
+            gc.collect()
+            gc.freeze()
         self.drives.discover()
         for node in self.drives.nodes:
             read = self.drives.read_param
@@ -128,12 +136,6 @@ class Session:
             self.drives.clients.items()})
         self.note("info", f"drives {list(self.drives.nodes)} found on "
                           f"{self.connection.description}")
-        # What is loaded by now (modules, the DBC, an arm model) lives as long as the session:
-        # kept out of the collector's full passes, which then scan only what the phases make
-        # instead of stalling the cycle for tens of ms. Garbage is collected first, so
-        # nothing dead is kept.
-        gc.collect()
-        gc.freeze()
 
     def close(self) -> Path:
         """Leave the drives disabled, finish the log (idempotent); return the log's path."""

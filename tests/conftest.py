@@ -19,6 +19,21 @@ from firmware_sim.embedded import EmbeddedSimulator
 from firmware_sim.hand import HandRoute
 from firmware_sim.plant import IDEAL_PLANT, PlantConfig, load_plant
 
+#: The modules of the second worker; every other module runs on the first. Chosen by the
+#: modules' measured times (``pytest --durations=0``), so that each worker gets about half:
+#: the first holds the log and demo modules, the second the session, playback and real-time
+#: ones and some of the short ones.
+SECOND_WORKER = frozenset({"test_session", "test_playback", "test_realtime", "test_mcap_log",
+                           "test_fit", "test_arm", "test_plant", "test_hand"})
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Put each test in its module's worker group (``--dist loadgroup``)."""
+    for item in items:
+        module = item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
+        group = "second" if module in SECOND_WORKER else "first"
+        item.add_marker(pytest.mark.xdist_group(group))
+
 
 @dataclass
 class BareHost:
