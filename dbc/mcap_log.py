@@ -57,6 +57,8 @@ from mcap.records import (
     SummaryOffset,
 )
 
+from dbc.errors import ArmregError
+
 ACTIVE_SUFFIX = ".active"
 
 #: Longest wall-clock interval between the writer's flushes, s: a crash of the writer loses
@@ -84,7 +86,7 @@ _MESSAGE_FIXED = 2 + 4 + 8 + 8
 _ORJSON_OPTIONS = orjson.OPT_NON_STR_KEYS | orjson.OPT_SERIALIZE_NUMPY
 
 
-class LogWriteError(RuntimeError):
+class LogWriteError(ArmregError, RuntimeError):
     """The writer could not write the log (disk full, I/O error); it is incomplete.
 
     Raised by every call after the failure, and by :meth:`McapLog.close`; the ``.active``

@@ -28,7 +28,7 @@ AREAS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("session log (MCAP, JSON)", ("mcap_log.py", "session_log.py", "/mcap/", "/json/",
                                   "zstandard", "lz4", "orjson")),
     ("CAN codec", ("dbc/protocol.py", "/crccheck/", "/cantools/")),
-    ("MuJoCo", ("mujoco",)),
+    ("MuJoCo", ("mujoco", "mj_")),
     ("drives and arm", ("firmware_sim/",)),
     ("python-can", ("/can/",)),
     ("host", ("armreg_embedded/", "dbc/")),
@@ -60,10 +60,11 @@ def run_demo(arguments: list[str]) -> dict[str, float]:
     }
 
 
-def area_of(filename: str) -> str:
-    """Return the area a function's file belongs to."""
+def area_of(filename: str, function: str) -> str:
+    """Return the area a function belongs to, by its file (a built-in: by its name)."""
+    where = function if filename == "~" else filename  # cProfile's file of a built-in
     for area, markers in AREAS:
-        if any(marker in filename for marker in markers):
+        if any(marker in where for marker in markers):
             return area
     return "other (numpy, scipy, interpreter)"
 
@@ -77,8 +78,9 @@ def profile_demo(arguments: list[str]) -> dict[str, float]:
         profiler.runcall(cli.main, ["demo", "--log-dir", folder, *arguments])
     stats: dict[Any, Any] = pstats.Stats(profiler).stats  # type: ignore[attr-defined]
     spent: dict[str, float] = {}
-    for (filename, _, _), (_, _, own, _, _) in stats.items():
-        spent[area_of(filename)] = spent.get(area_of(filename), 0.0) + own
+    for (filename, _, function), (_, _, own, _, _) in stats.items():
+        area = area_of(filename, function)
+        spent[area] = spent.get(area, 0.0) + own
     total = sum(spent.values())
     return {area: 100.0 * seconds / total
             for area, seconds in sorted(spent.items(), key=lambda item: -item[1])}
