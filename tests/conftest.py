@@ -19,20 +19,21 @@ from firmware_sim.embedded import EmbeddedSimulator
 from firmware_sim.hand import HandRoute
 from firmware_sim.plant import IDEAL_PLANT, PlantConfig, load_plant
 
-#: The worker group of each long module (``--dist loadgroup``; every other module is in
-#: group "a"). Three groups of about equal test time, by a fresh clone's measured times
-#: (``pytest -v --durations=0``), for three workers on two cores: while one waits on a
-#: real-time process or a subprocess, the other two have the cores.
-WORKER_GROUPS = {"test_log": "a", "test_demo": "b", "test_playback": "b",
-                 "test_session": "c", "test_realtime": "c", "test_mcap_log": "c",
-                 "test_quality": "c"}
+#: The modules of the second worker; every other module runs on the first. Chosen by the
+#: modules' measured times on a fresh clone (``pytest -v --durations=0``: the first worker
+#: has the log and demo modules and test_quality's cold mypy run, about 112 s; the second
+#: the session, playback and real-time ones and some short ones, about 112 s).
+SECOND_WORKER = frozenset({"test_session", "test_playback", "test_realtime", "test_mcap_log",
+                           "test_fit", "test_arm", "test_plant", "test_hand", "test_drive",
+                           "test_design", "test_protocol_doc"})
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """Put each test in its module's worker group (``--dist loadgroup``)."""
     for item in items:
         module = item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
-        item.add_marker(pytest.mark.xdist_group(WORKER_GROUPS.get(module, "a")))
+        group = "second" if module in SECOND_WORKER else "first"
+        item.add_marker(pytest.mark.xdist_group(group))
 
 
 @dataclass
