@@ -15,6 +15,7 @@ costs one call per subscriber and nothing else.
 
 from __future__ import annotations
 
+import collections
 import enum
 import math
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -34,6 +35,7 @@ from dbc.protocol import (
     ParamError,
     PowerState,
     Rejection,
+    RejectReason,
 )
 from dbc.timing import period
 from dbc.typechecking import NodeId, Seconds
@@ -48,6 +50,9 @@ BURST_GAP = 5e-6
 #: and the drives' feedback (three FEEDBACK and at times three STATUS frames, 0.81 ms) never
 #: wait for each other on the bus; the host's burst (0.54 ms) ends before the next feedback.
 CYCLE_PHASE = 0.0009
+
+#: Refused frames kept with their details (all are counted, by reason).
+REJECTIONS_KEPT = 100
 
 #: Share of a feedback burst's phase error the cycle corrects at each burst: the cycle follows
 #: the drives' clock (their drift) but not the jitter of when their frames arrive, which on a
@@ -232,8 +237,11 @@ class HostCycle:
     ----------
     clients : dict
         The host's view of each drive, by node id.
-    rejections : list of Rejection
-        Frames the host refused (bad DLC, CRC, counter, value), oldest first.
+    rejections : collections.deque of Rejection
+        The latest :data:`REJECTIONS_KEPT` frames the host refused (bad DLC, CRC, counter,
+        value), oldest first: a hostile bus cannot grow it.
+    rejected : collections.Counter
+        Every frame refused since the start, by reason.
     period : float
         The cycle period, the DBC's SETPOINT cycle time, s.
     policy : SendPolicy
@@ -245,7 +253,9 @@ class HostCycle:
         self.bus = bus
         self.clock = clock
         self.clients = {n: DriveClient(n) for n in nodes}
-        self.rejections: list[Rejection] = []
+        self.rejections: collections.deque[Rejection] = collections.deque(
+            maxlen=REJECTIONS_KEPT)
+        self.rejected: collections.Counter[RejectReason] = collections.Counter()
         self.period = period("SETPOINT", nodes[0])
         self.policy = SendPolicy.ON_CHANGE
         self._host_state = host_state
@@ -318,6 +328,7 @@ class HostCycle:
             result = self._checker.check(msg)
             if isinstance(result, Rejection):
                 self.rejections.append(result)
+                self.rejected[result.reason] += 1
             elif isinstance(result, Frame) and result.node_id in clients:
                 feedback = clients[result.node_id].digest(result, self._burst_start)
                 if feedback is not None:

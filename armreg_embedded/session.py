@@ -153,12 +153,12 @@ class Session:
 
     def _note_rejections(self) -> None:
         """Log the frames either side refused during the session (bad CRC, counter, …)."""
-        rejections = self.drives.cycle.rejections
+        rejected = self.drives.cycle.rejected
         by_drive = {n: c.rejected_by_drive for n, c in self.drives.clients.items()
                     if c.rejected_by_drive}
-        if rejections:
-            reasons = sorted({r.reason.name for r in rejections})
-            self.note("warning", f"the host rejected {len(rejections)} frame(s): "
+        if rejected:
+            reasons = sorted(reason.name for reason in rejected)
+            self.note("warning", f"the host rejected {rejected.total()} frame(s): "
                                  f"{', '.join(reasons)}")
         if by_drive:
             self.note("warning", f"drives rejected host frames: {by_drive}")

@@ -9,7 +9,7 @@ from types import ModuleType
 import can
 import pytest
 
-from armreg_embedded.cycle import Feedback, HostCycle, SendPolicy, SetPoint
+from armreg_embedded.cycle import REJECTIONS_KEPT, Feedback, HostCycle, SendPolicy, SetPoint
 from dbc import protocol
 from dbc.protocol import FrameBuilder, RejectReason
 from dbc.timing import period
@@ -132,3 +132,15 @@ def test_rejected_frames_are_counted_and_not_acted_on(
                                                     RejectReason.REPEATED_COUNTER]
     assert seen == [NODES[0]]  # the good frame only
     assert all(c.feedback is None for c in cycle.clients.values() if c.node_id != NODES[0])
+
+
+def test_a_hostile_bus_cannot_grow_the_rejections(
+        bench: ModuleType, scripted: tuple[HostCycle, can.BusABC]) -> None:
+    cycle, bus = scripted
+    good, *_ = bench.feedback_frames(FrameBuilder(), 0.0, 5.0)
+    short = can.Message(arbitration_id=good.arbitration_id, data=good.data[:4],
+                        is_extended_id=False, timestamp=0.0)
+    bus.inbox.extend([short] * (3 * REJECTIONS_KEPT))
+    cycle.once(lambda now: True)
+    assert len(cycle.rejections) == REJECTIONS_KEPT  # the latest kept with their details
+    assert cycle.rejected == {RejectReason.BAD_DLC: 3 * REJECTIONS_KEPT}  # every one counted
