@@ -116,12 +116,17 @@ def test_heartbeat_goes_out_at_the_dbc_period(scripted: tuple[HostCycle, can.Bus
     assert isinstance(decoded, protocol.Frame) and decoded.signals["host_state"] == 3
 
 
+def _good_and_short(bench: ModuleType) -> tuple[can.Message, can.Message]:
+    """Return a good FEEDBACK frame and the same frame cut to four bytes (a bad DLC)."""
+    good, *_ = bench.feedback_frames(FrameBuilder(), 0.0, 5.0)
+    return good, can.Message(arbitration_id=good.arbitration_id, data=good.data[:4],
+                             is_extended_id=False, timestamp=0.0)
+
+
 def test_rejected_frames_are_counted_and_not_acted_on(
         bench: ModuleType, scripted: tuple[HostCycle, can.BusABC]) -> None:
     cycle, bus = scripted
-    good, *_ = bench.feedback_frames(FrameBuilder(), 0.0, 5.0)
-    short = can.Message(arbitration_id=good.arbitration_id, data=good.data[:4],
-                        is_extended_id=False, timestamp=0.0)
+    good, short = _good_and_short(bench)
     again = can.Message(arbitration_id=good.arbitration_id, data=good.data,
                         is_extended_id=False, timestamp=0.001)
     seen: list[int] = []
@@ -137,9 +142,7 @@ def test_rejected_frames_are_counted_and_not_acted_on(
 def test_a_hostile_bus_cannot_grow_the_rejections(
         bench: ModuleType, scripted: tuple[HostCycle, can.BusABC]) -> None:
     cycle, bus = scripted
-    good, *_ = bench.feedback_frames(FrameBuilder(), 0.0, 5.0)
-    short = can.Message(arbitration_id=good.arbitration_id, data=good.data[:4],
-                        is_extended_id=False, timestamp=0.0)
+    _, short = _good_and_short(bench)
     bus.inbox.extend([short] * (3 * REJECTIONS_KEPT))
     cycle.once(lambda now: True)
     assert len(cycle.rejections) == REJECTIONS_KEPT  # the latest kept with their details
