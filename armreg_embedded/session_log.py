@@ -225,17 +225,13 @@ class SessionLog:
         self.mcap.write("/supervisor/state", STATE_CHANGE, now, {
             "source": source, "dest": dest, "trigger": trigger, "reason": reason})
 
-    def joint_state(self, now: float, message: dict[str, Any]) -> None:
-        """Log one joint state (an ``armreg.JointState``), encoded now."""
-        self.mcap.write(f"/joint/{message['node_id']}/state", JOINT_STATE, now, message)
-
     def joint_fields(self, now: float, node_id: int, position_deg: float,
                      setpoint_deg: float | None, velocity_dps: float, voltage: float,
                      saturated: bool, power_state: str | None, mode: str | None) -> None:
-        """Log one joint state from its fields; the JSON is made on the writer thread.
+        """Log one joint state (an ``armreg.JointState``) from its fields.
 
-        The same record as :meth:`joint_state` (``error_deg`` is set-point - position), without
-        a dict or an encoding on the caller's thread.
+        ``error_deg`` is set-point - position; the JSON is made by the log's writer, so the
+        caller builds no dict and encodes nothing.
 
         Parameters
         ----------

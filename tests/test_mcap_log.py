@@ -51,7 +51,9 @@ def test_every_message_lands_in_call_order_and_reads_back(tmp_path: Path) -> Non
         state = {"node_id": 1 + k % 3, "position_deg": 0.1 * k, "setpoint_deg": None,
                  "error_deg": None, "velocity_dps": -1.5, "voltage": 2.0, "saturated": False,
                  "power_state": "ENABLED", "mode": None}
-        log.joint_state(now, state)
+        log.joint_fields(now, state["node_id"], state["position_deg"], None,
+                         state["velocity_dps"], state["voltage"], state["saturated"],
+                         state["power_state"], state["mode"])
         expected.append((f"/joint/{state['node_id']}/state", origin + round(now * 1e9),
                          origin + round(now * 1e9), state))
         if k % 500 == 0:
@@ -122,7 +124,7 @@ def test_non_finite_numbers_are_refused_at_the_call(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="not JSON compliant"):
         log.record("/r", {"title": "test.R"}, 0.0, {"x": [1.0, math.nan]})
     with pytest.raises(ValueError, match="not JSON compliant"):
-        log.joint_state(0.0, {"node_id": 1, "position_deg": math.inf})
+        log.joint_fields(0.0, 1, math.inf, None, 0.0, 0.0, False, None, None)
     with pytest.raises(ValueError, match="not JSON compliant"):
         log.frame(can.Message(arbitration_id=1, data=b"", timestamp=math.nan), True, 0.0)
     log.record("/r", {"title": "test.R"}, 1.0, {"x": None, "y": "null"})
@@ -217,13 +219,14 @@ def test_a_killed_writer_leaves_a_salvageable_prefix(tmp_path: Path) -> None:
     assert len(counts) >= safe
 
 
-def test_joint_fields_log_the_same_record_as_joint_state(tmp_path: Path) -> None:
+def test_joint_fields_log_the_joint_state_record(tmp_path: Path) -> None:
     log = SessionLog(tmp_path, "test")
     cases = [(1, 12.5, 12.75, -3.0, 1.25, True, "ENABLED", "POSITION"),
              (2, -0.001, None, 0.0, 0.0, False, None, None)]
+    expected = []
     for k, (node, position, setpoint, velocity, voltage, saturated, state, mode) in enumerate(
             cases):
-        log.joint_state(0.01 * k, {
+        expected.append({
             "node_id": node, "position_deg": position, "setpoint_deg": setpoint,
             "error_deg": None if setpoint is None else setpoint - position,
             "velocity_dps": velocity, "voltage": voltage, "saturated": saturated,
@@ -235,6 +238,5 @@ def test_joint_fields_log_the_same_record_as_joint_state(tmp_path: Path) -> None
     with pytest.raises(ValueError, match="not JSON compliant"):
         log.joint_fields(1.0, 1, 0.0, math.inf, 0.0, 0.0, False, None, None)
     messages = _read(log.close())
-    assert len(messages) == 4
-    for a, b in zip(messages[0::2], messages[1::2], strict=True):
-        assert a == b
+    assert [(m[0], m[3]) for m in messages] == [
+        (f"/joint/{e['node_id']}/state", e) for e in expected]

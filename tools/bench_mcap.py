@@ -9,17 +9,18 @@ STATUS frames received. Two runs:
   :meth:`close` (the writer draining, compressing and finishing the file).
 - **real time**: one cycle every 2 ms of wall time for ``--realtime-seconds``; every log call
   is timed on its own, so p99 and max show how long a single call held up the control loop
-  (a flush inside the call, or waiting for the GIL while a writer thread runs).
+  (a flush inside the call, a hand-over to the writer).
 
-Only the calls the session makes today are used (``SessionLog.frame``, ``joint_state``), so
-the script runs unchanged on an older commit for a before/after comparison.
+The calls are the ones the session makes (``SessionLog.frame``, ``joint_fields``); on an
+older commit, which has no ``joint_fields``, its ``joint_state`` instead, so the script runs
+unchanged there for a before/after comparison.
 
 ``--compression zstd:1,zstd:3,lz4,none`` repeats the virtual-time run for each chunk
 compression (speed and file size; needs the log of this commit). A control loop without any
 logging is timed too: its wake-up lateness is what the machine's load alone costs.
 
 Usage: ``python tools/bench_mcap.py [--sim-seconds S] [--realtime-seconds S] [--repeat N]
-[--compression LIST] [--joint-fields] [--json FILE]``.
+[--compression LIST] [--json FILE]``.
 """
 
 from __future__ import annotations
@@ -41,8 +42,6 @@ NODES = (1, 2, 3)
 #: Host cycle (SETPOINT, FEEDBACK) and heartbeat/STATUS period, s.
 CYCLE = 0.002
 SLOW_EVERY = 25  # cycles: 50 ms
-#: Log joint states through SessionLog.joint_fields (--joint-fields) instead of joint_state.
-FIELDS = False
 #: Distinct cycles prepared in advance, so frame building is not part of what is timed.
 PREPARED = 500
 
@@ -73,6 +72,17 @@ def _prepare() -> list[tuple[list[can.Message], list[can.Message], list[dict[str
     return cycles
 
 
+def _log_joint(log: SessionLog, now: float, state: dict[str, Any]) -> None:
+    """Log a joint state as the session does (an older log: through its ``joint_state``)."""
+    fields = getattr(log, "joint_fields", None)
+    if fields is None:
+        log.joint_state(now, state)  # type: ignore[attr-defined, unused-ignore]
+        return
+    fields(now, state["node_id"], state["position_deg"], state["setpoint_deg"],
+           state["velocity_dps"], state["voltage"], state["saturated"], state["power_state"],
+           state["mode"])
+
+
 def _cycle(log: SessionLog, prepared: tuple[list[can.Message], list[can.Message],
                                             list[dict[str, Any]], list[can.Message]],
            k: int, now: float) -> int:
@@ -82,14 +92,8 @@ def _cycle(log: SessionLog, prepared: tuple[list[can.Message], list[can.Message]
         log.frame(msg, True, now)
     for msg in rx:
         log.frame(msg, False, now)
-    if FIELDS:
-        for j in joints:
-            log.joint_fields(now, j["node_id"], j["position_deg"],  # type: ignore[attr-defined, unused-ignore]
-                             j["setpoint_deg"], j["velocity_dps"], j["voltage"], j["saturated"],
-                             j["power_state"], j["mode"])
-    else:
-        for state in joints:
-            log.joint_state(now, state)
+    for state in joints:
+        _log_joint(log, now, state)
     if k % SLOW_EVERY == 0:
         log.frame(slow[0], True, now)
         for msg in slow[1:]:
@@ -159,7 +163,7 @@ def real_time(wall_seconds: float, cycles: list[Any]) -> dict[str, float]:
                 calls.append(clock() - t0)
             for state in joints:
                 t0 = clock()
-                log.joint_state(t, state)
+                _log_joint(log, t, state)
                 calls.append(clock() - t0)
             if k % SLOW_EVERY == 0:
                 for i, msg in enumerate(slow):
@@ -192,12 +196,8 @@ def main() -> None:
     parser.add_argument("--compression", default="",
                         help="comma-separated chunk compressions to compare (zstd:LEVEL, lz4, "
                              "none)")
-    parser.add_argument("--joint-fields", action="store_true",
-                        help="log joint states with SessionLog.joint_fields (virtual time)")
     parser.add_argument("--json", type=Path, help="also write the figures to this file")
     args = parser.parse_args()
-    global FIELDS
-    FIELDS = args.joint_fields
     cycles = _prepare()
     compressions = {}
     for choice in filter(None, args.compression.split(",")):
