@@ -94,16 +94,11 @@ class Trajectory:
         """Length, s."""
         return float(self.t[-1])
 
-    def sample(self, tau: float) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Return q, v, acc at trajectory time tau (linear between grid points)."""
-        k, w = self._cell(tau)
-        return tuple(arr[k] + w * (arr[k + 1] - arr[k])
-                     for arr in (self.q, self.v, self.acc))
-
     def sample_joint(self, tau: float, joint: int) -> tuple[float, float, float]:
-        """Return q, v, acc of one joint (column) at trajectory time tau, as `sample` does.
+        """Return q, v, acc of one joint (column) at trajectory time tau, deg, deg/s, deg/s².
 
-        In plain floats: the playback asks this for every joint every cycle.
+        Linear between grid points, held at the ends; in plain floats, as the playback asks
+        this for every joint every cycle.
         """
         k, w = self._cell(tau)
         q, v, acc = self._lists

@@ -201,8 +201,8 @@ def test_other_arms_play_a_taught_weld_seam_within_a_tenth_of_a_degree(
         assert ours.rms_taught_deg < bare.rms_taught_deg, (name, ours, bare)
 
 
-def test_per_joint_samples_equal_the_whole_arm_ones() -> None:
-    # The playback's per-joint fast paths must give what the array forms give.
+def test_per_joint_samples_interpolate_the_arrays() -> None:
+    # The playback's per-joint fast paths must give what interpolating the arrays gives.
     rng = np.random.default_rng(7)
     t = np.cumsum(rng.uniform(0.001, 0.01, 200))
     route = Route("random", t, rng.normal(0.0, 30.0, (200, 3)))
@@ -213,7 +213,7 @@ def test_per_joint_samples_equal_the_whole_arm_ones() -> None:
             assert route.angle_at(when, joint) == pytest.approx(route.at(when)[0, joint],
                                                                 abs=1e-12)
     for tau in [-0.5, *rng.uniform(0.0, 1.0, 50), 0.5, 1.0, 2.0]:
-        whole = trajectory.sample(tau)
         for joint in range(3):
             assert trajectory.sample_joint(tau, joint) == pytest.approx(
-                tuple(float(part[joint]) for part in whole), abs=1e-12)
+                tuple(float(np.interp(tau, grid, part[:, joint]))
+                      for part in (trajectory.q, trajectory.v, trajectory.acc)), abs=1e-12)
