@@ -20,9 +20,7 @@ from numpy.typing import NDArray
 from scipy.signal import savgol_filter
 
 from armreg_embedded.cycle import FRAME_TIME, Feedback, SetPoint
-
-# Re-exported: the session takes the default tolerance from here with the playback it runs.
-from armreg_embedded.defaults import PATH_TOLERANCE as PATH_TOLERANCE
+from armreg_embedded.defaults import PATH_TOLERANCE
 from armreg_embedded.route import Route
 from dbc.errors import ArmregError
 from dbc.typechecking import NodeId
@@ -318,6 +316,7 @@ class Playback:
         self.feedforward_lead = feedforward_lead
         self.stage = Stage.APPROACH
         self._moves = {Stage.APPROACH: approach_move, Stage.ROUTE: trajectory}
+        self._route_start = float(route.t[0])  # read every sample: a float, not numpy's
         self._clock = _PathClock()
         self._history: list[tuple[float, Stage, float]] = []  # (time, stage, tau)
         self._samples = {n: _Samples() for n in self.nodes}
@@ -416,7 +415,7 @@ class Playback:
         taught = None
         if stage is Stage.ROUTE:
             samples = self._samples[node]
-            route_time = self.route.t[0] + tau / self.trajectory.scale
+            route_time = self._route_start + tau / self.trajectory.scale
             taught = self.route.angle_at(route_time, column)
             samples.t.append(t)
             samples.y.append(feedback.position)

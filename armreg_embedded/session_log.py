@@ -110,7 +110,7 @@ _DIRECTION = ("rx", "tx")
 
 
 def _frame_json(fields: tuple[float, int, bool, bool, bool, int, bytes, bool]) -> bytes:
-    """Return the ``armreg.CanFrame`` JSON of a frame's fields (run on the writer thread).
+    """Return the ``armreg.CanFrame`` JSON of a frame's fields (run by the log's writer process).
 
     The time stamp was checked finite by the caller (orjson would write a NaN as null).
     """
@@ -122,7 +122,7 @@ def _frame_json(fields: tuple[float, int, bool, bool, bool, int, bytes, bool]) -
 
 def _joint_json(fields: tuple[int, float, float | None, float, float, bool, str | None,
                               str | None]) -> bytes:
-    """Return the ``armreg.JointState`` JSON of a joint's fields (run on the writer thread)."""
+    """Return the ``armreg.JointState`` JSON of a joint's fields (run by the log's writer)."""
     node_id, position, setpoint, velocity, voltage, saturated, power_state, mode = fields
     return orjson.dumps({
         "node_id": node_id, "position_deg": position, "setpoint_deg": setpoint,
@@ -169,8 +169,8 @@ class SessionLog:
     def frame(self, msg: can.Message, tx: bool, now: float) -> None:
         """Log a raw CAN frame (log time: now; publish time: the frame's time stamp).
 
-        Only the frame's fields are copied here (a tuple); its JSON is made on the writer
-        thread.
+        Only the frame's fields are copied here (a tuple); its JSON is made by the log's
+        writer process.
 
         Raises
         ------
@@ -185,34 +185,6 @@ class SessionLog:
                              (timestamp, msg.arbitration_id, bool(msg.is_extended_id),
                               bool(msg.is_remote_frame), bool(msg.is_error_frame), msg.dlc,
                               bytes(msg.data), bool(tx)))
-
-    def frame_fields(self, tx: bool, now: float, timestamp: float, arbitration_id: int,
-                     extended: bool, remote: bool, error: bool, dlc: int, data: bytes) -> None:
-        """Log a raw CAN frame given by its fields (:meth:`frame` without a ``can.Message``).
-
-        Parameters
-        ----------
-        tx : bool
-            Sent by the host (``/can/tx``), else received (``/can/rx``).
-        now : float
-            Log time, s on the session clock.
-        timestamp : float
-            The frame's time stamp, s on the session clock (the publish time).
-        arbitration_id, extended, remote, error, dlc : int, bool, bool, bool, int
-            The frame's ID and flags and its data length code.
-        data : bytes
-            The payload (immutable: it is encoded later, on the writer thread).
-
-        Raises
-        ------
-        ValueError
-            If the time stamp is not finite (it could not be written as JSON).
-        """
-        channel = self._frame_channels[1 if tx else 0] or self._frame_channel(tx)
-        self._write_deferred(channel, now, finite(timestamp),
-                             _frame_json, (timestamp, arbitration_id, bool(extended),
-                                           bool(remote), bool(error), dlc, bytes(data),
-                                           bool(tx)))
 
     def _frame_channel(self, tx: bool) -> int:
         channel = self.mcap.channel("/can/tx" if tx else "/can/rx", CAN_FRAME)

@@ -156,7 +156,8 @@ class McapFileWriter:
                  zstd_level: int | None = None) -> None:
         self._stream = stream
         self._chunk_size = chunk_size
-        self._compression = compression
+        # The chunks' MCAP compression field ("none" is empty).
+        self._compression = "" if compression == "none" else compression
         self._compress: Callable[[bytes], bytes]
         zstd_level = ZSTD_LEVEL if zstd_level is None else zstd_level
         if compression == "zstd":
@@ -251,7 +252,7 @@ class McapFileWriter:
         start, end = self._chunk_start, self._chunk_end
         chunk_offset = self._stream.tell()
         chunk = _record_bytes(Chunk(
-            compression=chunk_compression(self._compression), data=compressed,
+            compression=self._compression, data=compressed,
             message_start_time=start, message_end_time=end,
             uncompressed_crc=zlib.crc32(raw), uncompressed_size=len(raw)))
         index_offset = chunk_offset + len(chunk)
@@ -270,8 +271,8 @@ class McapFileWriter:
         self._chunk_indexes.append(ChunkIndex(
             message_start_time=start, message_end_time=end, chunk_start_offset=chunk_offset,
             chunk_length=len(chunk), message_index_offsets=offsets,
-            message_index_length=position - index_offset, compression=chunk_compression(
-                self._compression), compressed_size=len(compressed),
+            message_index_length=position - index_offset, compression=self._compression,
+            compressed_size=len(compressed),
             uncompressed_size=len(raw)))
         self._message_count += self._messages
         self._start_time = start if self._start_time is None else min(self._start_time, start)
@@ -337,15 +338,11 @@ class McapFileWriter:
         self._stream.flush()
 
 
-def chunk_compression(name: str) -> str:
-    """Return the MCAP compression field for a compression choice (``none`` is empty)."""
-    return "" if name == "none" else name
-
-
-#: A queue item: channel id (0 for an operation on the file), log time and publish time on
+#: A batch item: channel id (0 for an operation on the file), log time and publish time on
 #: the caller's clock (s; publish None for the log time), an encoder or None, the payload.
-#: For channel 0 the encoder is called with the file writer and the payload.
-Item = tuple[int, float, float | None, Callable[..., Any] | None, Any]
+#: For channel 0 the encoder is the name of the McapFileWriter method to call with the
+#: payload's arguments.
+Item = tuple[int, float, float | None, Callable[..., Any] | str | None, Any]
 
 
 class McapLog:
@@ -437,10 +434,10 @@ class McapLog:
                     schema_id = self._schemas.get(name)
                     if schema_id is None:
                         schema_id = self._schemas[name] = len(self._schemas) + 1
-                        self._put((0, 0.0, None, _add_schema,
+                        self._put((0, 0.0, None, "add_schema",
                                    (schema_id, name, json.dumps(schema).encode("utf-8"))))
                     channel_id = len(self._channels) + 1
-                    self._put((0, 0.0, None, _add_channel, (channel_id, topic, schema_id)))
+                    self._put((0, 0.0, None, "add_channel", (channel_id, topic, schema_id)))
                     self._channels[topic] = channel_id
         return channel_id
 
@@ -491,20 +488,16 @@ class McapLog:
         payload : object
             Picklable and immutable (a tuple of numbers, strings, bytes).
         """
-        # _put, inlined: this is the call a control loop makes most.
-        batch = self._batch
-        batch.append((channel_id, seconds, publish_seconds, encode, payload))
-        if len(batch) >= BATCH_ITEMS or time.monotonic() >= self._due:
-            self._send()
+        self._put((channel_id, seconds, publish_seconds, encode, payload))
 
     def metadata(self, name: str, values: dict[str, str]) -> None:
         """Write a metadata record."""
-        self._put((0, 0.0, None, _add_metadata, (name, dict(values))))
+        self._put((0, 0.0, None, "add_metadata", (name, dict(values))))
 
     def attachment(self, name: str, media_type: str, data: bytes) -> None:
         """Attach a file (e.g. the DBC)."""
         now = time.time_ns()
-        self._put((0, 0.0, None, _add_attachment, (now, now, name, media_type, bytes(data))))
+        self._put((0, 0.0, None, "add_attachment", (now, now, name, media_type, bytes(data))))
 
     def _put(self, item: Item) -> None:
         if self._closed:
@@ -650,8 +643,8 @@ def _write_log(pipe: Connection, path: Path, profile: str, compression: str, chu
                 if not data:
                     break
                 for channel_id, seconds, publish, encode, payload in pickle.loads(data):
-                    if channel_id == 0:
-                        encode(file, payload)
+                    if channel_id == 0:  # schema, channel, metadata or attachment
+                        getattr(file, encode)(*payload)
                         continue
                     log_time = origin + round(seconds * 1e9)
                     add(channel_id, log_time, log_time if publish is None
@@ -671,22 +664,6 @@ def _write_log(pipe: Connection, path: Path, profile: str, compression: str, chu
         return
     with contextlib.suppress(OSError):  # a caller that died is not there to hear it
         pipe.send(None)
-
-
-def _add_schema(file: McapFileWriter, args: tuple[int, str, bytes]) -> None:
-    file.add_schema(*args)
-
-
-def _add_channel(file: McapFileWriter, args: tuple[int, str, int]) -> None:
-    file.add_channel(*args)
-
-
-def _add_metadata(file: McapFileWriter, args: tuple[str, dict[str, str]]) -> None:
-    file.add_metadata(*args)
-
-
-def _add_attachment(file: McapFileWriter, args: tuple[int, int, str, str, bytes]) -> None:
-    file.add_attachment(*args)
 
 
 def finite(value: float) -> float:

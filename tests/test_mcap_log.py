@@ -101,12 +101,14 @@ def test_close_is_idempotent_and_later_writes_are_refused(tmp_path: Path) -> Non
     assert [p.name for p in tmp_path.iterdir()] == ["x.mcap"]
     with pytest.raises(LogWriteError, match="closed"):
         log.write("/t", SCHEMA, 1.0, {"i": 2})
+    with pytest.raises(LogWriteError, match="closed"):  # the hot path is refused too
+        log.write_deferred(log.channel("/t", SCHEMA), 1.0, None, encode_json, {"i": 3})
     assert [m[3] for m in _read(tmp_path / "x.mcap")] == [{"i": 1}]
 
 
 def test_a_full_disk_surfaces_on_the_next_write_and_on_close(tmp_path: Path) -> None:
     active = tmp_path / "x.mcap.active"
-    active.symlink_to("/dev/full")  # every write the writer thread makes fails with ENOSPC
+    active.symlink_to("/dev/full")  # every write the writer process makes fails with ENOSPC
     log = McapLog(tmp_path / "x.mcap", chunk_size=1024)
     deadline = time.monotonic() + 30.0
     with pytest.raises(LogWriteError, match="No space left on device"):

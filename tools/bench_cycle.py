@@ -106,7 +106,7 @@ def run(cycles: int) -> dict[str, Any]:
     bus.shutdown()
     micros = sorted(1e6 * e for e in elapsed)
     return {"cycles": cycles, "frames_in_per_cycle": len(nodes),
-            "frames_out": len(bus.sent), "rejected": len(cycle.rejections),
+            "frames_out": len(bus.sent), "rejected": cycle.rejected.total(),
             "p50_us": micros[len(micros) // 2], "p99_us": micros[int(0.99 * (len(micros) - 1))],
             "mean_us": statistics.fmean(micros)}
 

@@ -40,10 +40,10 @@ from typing import IO, Any
 
 import numpy as np
 
+from armreg_embedded.defaults import PATH_TOLERANCE
 from armreg_embedded.logs.read import SessionLogFile, phases
 from armreg_embedded.phases.design import DesignRunner
 from armreg_embedded.phases.playback import PlaybackRunner
-from armreg_embedded.playback import PATH_TOLERANCE
 from armreg_embedded.report import table
 from armreg_embedded.subparsers.common import add_bus_arguments, open_session
 from armreg_embedded.subparsers.demo import DEMO_ROUTE

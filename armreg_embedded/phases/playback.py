@@ -7,9 +7,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from armreg_embedded.cycle import Feedback, SendPolicy
+from armreg_embedded.defaults import PATH_TOLERANCE
 from armreg_embedded.phases import PhaseRunner, vars_of
 from armreg_embedded.playback import (
-    PATH_TOLERANCE,
     FeedforwardModel,
     JointReport,
     Playback,

@@ -65,7 +65,7 @@ def _do_demo(args: argparse.Namespace) -> int:
     from armreg_embedded.simulator import open_embedded
 
     wall_start = time.perf_counter()
-    paths = DataPaths(args.log_dir / "profile.json", args.log_dir / "routes", args.log_dir)
+    paths = DataPaths.under(args.log_dir, logs=args.log_dir)
     connection = open_embedded(args.plant, args.hand, paced=args.realtime)
     with connection:
         session = Session(connection, paths, print)
