@@ -20,7 +20,7 @@ from mcap.reader import make_reader
 
 from armreg_embedded.salvage import salvage
 from armreg_embedded.session_log import SessionLog
-from dbc.mcap_log import LogWriteError, McapLog, encode_json
+from dbc.mcap_log import SEND_INTERVAL, LogWriteError, McapLog, encode_json
 
 SCHEMA = {"title": "test.Count", "type": "object"}
 ROOT = Path(__file__).resolve().parents[1]
@@ -191,11 +191,13 @@ while True:
         print(f"written {i}", flush=True)
 """
 
-#: What a kill may cost, s of wall time: the flush interval plus the last flush and scheduling.
-MAY_LOSE = 1.0 + 0.2
+#: What a kill of the caller may cost, s of wall time: the batch it had not handed over yet,
+#: and scheduling.
+MAY_LOSE = SEND_INTERVAL + 0.2
+_MAGIC = b"\x89MCAP0\r\n"
 
 
-def test_a_killed_writer_leaves_a_salvageable_prefix(tmp_path: Path) -> None:
+def test_a_killed_caller_leaves_a_file_its_writer_finished(tmp_path: Path) -> None:
     script = tmp_path / "writer.py"
     script.write_text(KILLED_WRITER, encoding="utf-8")
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -215,7 +217,12 @@ def test_a_killed_writer_leaves_a_salvageable_prefix(tmp_path: Path) -> None:
     os.kill(process.pid, signal.SIGKILL)
     assert process.wait(10.0) == -signal.SIGKILL
     safe = max(n for t, n in lines if t <= killed - MAY_LOSE)
-    salvaged = salvage(tmp_path / "c.mcap.active")
+    active = tmp_path / "c.mcap.active"
+    deadline = time.monotonic() + 10.0
+    while not active.read_bytes().endswith(_MAGIC) and time.monotonic() < deadline:
+        time.sleep(0.05)  # the orphaned writer finishes what it was handed
+    assert active.read_bytes().endswith(_MAGIC), "the writer did not finish the file"
+    salvaged = salvage(active)
     counts = [m[3]["i"] for m in _read(salvaged)]
     assert counts == list(range(len(counts)))  # in order, no gap
     assert len(counts) >= safe
