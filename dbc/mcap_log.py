@@ -74,8 +74,9 @@ STALL = 0.001
 #: Uncompressed chunk size, bytes, at which a chunk is finished before the next flush.
 CHUNK_SIZE = 1024 * 1024
 #: Chunk compression of new logs (``zstd``, ``lz4`` or ``none``) and the zstd level: level 1
-#: makes files ~8 % larger than level 3 for ~20 % less writer time, lz4 ~35 % larger, none 6x
-#: (tools/bench_mcap.py --compression; docs/log-format.md).
+#: makes files about 9 % larger than level 3, lz4 about 35 %, none about 6x, level 1 costing
+#: the least time of the zstd levels (``tools/bench_mcap.py --compression
+#: zstd:1,zstd:3,lz4,none`` prints each one's time per message and size).
 COMPRESSION = "zstd"
 ZSTD_LEVEL = 1
 

@@ -204,7 +204,7 @@ def main() -> None:
         from dbc import mcap_log
         name, _, level = choice.partition(":")
         mcap_log.COMPRESSION = name  # type: ignore[attr-defined, unused-ignore]
-        mcap_log.ZSTD_LEVEL = int(level or 3)  # type: ignore[attr-defined, unused-ignore]
+        mcap_log.ZSTD_LEVEL = int(level) if level else mcap_log.ZSTD_LEVEL  # type: ignore[attr-defined, unused-ignore]
         runs = [virtual_time(args.sim_seconds, cycles) for _ in range(args.repeat)]
         compressions[choice] = {k: statistics.median(r[k] for r in runs) for k in runs[0]}
         c = compressions[choice]

@@ -48,10 +48,9 @@ from armreg_embedded.report import table
 from armreg_embedded.subparsers.common import add_bus_arguments, open_session
 from armreg_embedded.subparsers.demo import DEMO_ROUTE
 from dbc import protocol
-from dbc.timing import period
+from dbc.timing import period, watchdog_default
 from firmware_sim.netns import inside, network_namespace
-from firmware_sim.parameters import default_values
-from firmware_sim.plant import DEFAULT_PLANT, load_plant
+from firmware_sim.plant import DEFAULT_PLANT
 
 #: Issue 9's targets: period jitter p99, s; longest allowed gap, s; playback to cover, s;
 #: real-time RMS against the virtual-time figure.
@@ -474,17 +473,17 @@ def host_cycle(log: SessionLogFile, sent: SentFrames) -> dict[str, Any]:
             else None}
 
 
-def heartbeat(sent: SentFrames, plant: Path) -> dict[str, Any]:
+def heartbeat(sent: SentFrames) -> dict[str, Any]:
     """Return the longest gap between the host's heartbeats against the watchdog timeout.
 
-    The timeout is the drive's default ``watchdog_timeout`` parameter (the host does not
-    change it); the longest gap between any two host frames is given too, since every
-    valid host frame feeds the watchdog.
+    The timeout is the drives' power-up ``watchdog_timeout`` (the DBC's ``WatchdogDefault``;
+    the host does not change it); the longest gap between any two host frames is given too,
+    since every valid host frame feeds the watchdog.
     """
     stamps = sent.stamps_of(protocol.frame_id("HOST_HEARTBEAT"))
     gaps = np.diff(stamps)
     every = np.diff(sent.stamps)
-    watchdog = default_values(load_plant(plant).joints[0])["watchdog_timeout"]
+    watchdog = watchdog_default()
     return {"heartbeats": int(stamps.size), "nominal_s": period("HOST_HEARTBEAT"),
             "max_gap_s": float(gaps.max()) if gaps.size else float("nan"),
             "max_host_frame_gap_s": float(every.max()) if every.size else float("nan"),
@@ -573,7 +572,7 @@ def measure(data: Path, plant: Path, route: str, seconds: float, work: Path,
         result.update(
             host_log=str(log.path), truth_log=str(truth_path),
             playback_s=sum(p.duration_s for p in phases(log) if p.state == "PLAYBACK"),
-            cycle=host_cycle(log, sent), heartbeat=heartbeat(sent, plant),
+            cycle=host_cycle(log, sent), heartbeat=heartbeat(sent),
             watchdog=watchdog_trips(truth, log), reports=len(reports),
             rms=pooled_rms(reports),
             warnings=[m.data["message"] for m in log.messages(["/log"])

@@ -27,7 +27,7 @@ from typing import Any
 AREAS: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("session log (MCAP, JSON)", ("mcap_log.py", "session_log.py", "/mcap/", "/json/",
                                   "zstandard", "lz4", "orjson")),
-    ("CAN codec", ("dbc/protocol.py", "/crccheck/", "/cantools/")),
+    ("CAN codec", ("dbc/protocol.py", "/cantools/")),
     ("MuJoCo", ("mujoco", "mj_")),
     ("drives and arm", ("firmware_sim/",)),
     ("python-can", ("/can/",)),
