@@ -43,6 +43,7 @@ from scipy.signal import lfilter
 from armreg_embedded.defaults import DESIGN_B_MULTIPLIER, DESIGN_POT, DESIGN_TS
 from armreg_embedded.fit import JointModel
 from dbc.drive_law import (
+    DEFAULT_LOOP_HZ,
     LoopGains,
     PositionLoop,
     counts_per_rev_of,
@@ -50,7 +51,6 @@ from dbc.drive_law import (
 )
 from dbc.errors import ArmregError
 from dbc.joint_equation import JointEquation
-from dbc.parameters import DEFAULT_LOOP_HZ
 
 Array = NDArray[np.floating[Any]]
 

@@ -12,10 +12,9 @@ from numpy.typing import NDArray
 from scipy.integrate import cumulative_trapezoid
 from scipy.optimize import brentq, least_squares
 
-from dbc.drive_law import p_output, proportional
+from dbc.drive_law import DEFAULT_LOOP_HZ, p_output, proportional
 from dbc.errors import ArmregError
 from dbc.joint_equation import JointEquation, friction_direction, zoh_coefficients
-from dbc.parameters import DEFAULT_LOOP_HZ
 
 FloatArray = NDArray[np.float64]
 

@@ -32,7 +32,11 @@ from typing import Any, TypeVar
 import numpy as np
 from numpy.typing import NDArray
 
-from dbc.parameters import DEFAULT_LOOP_HZ
+#: The drive's control-loop rate at power-up, Hz (what a design assumes unless told); the
+#: parameter table's default of ``loop_rate``. Here, with the law, so that the law loads
+#: without the protocol.
+DEFAULT_LOOP_HZ = 1000.0
+
 
 #: A signal: one value per tick, or a whole sequence of ticks at once.
 Signal = TypeVar("Signal", float, NDArray[np.floating[Any]])

@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass, replace
 
 from dbc import protocol
+from dbc.drive_law import DEFAULT_LOOP_HZ
 from dbc.protocol import PowerState
 from dbc.timing import period, watchdog_default
 
@@ -52,8 +53,6 @@ class ParameterSpec:
         return min(max(value, self.minimum), self.maximum)
 
 
-#: The drive's control-loop rate at power-up, Hz (what a design assumes unless told).
-DEFAULT_LOOP_HZ = 1000.0
 
 #: The parameters as the DBC names them; ranges marked ``inf`` and defaults None are the
 #: joint's own (see :func:`parameter_table`). Timing defaults come from the DBC: the feedback

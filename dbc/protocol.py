@@ -272,7 +272,6 @@ class _MessageInfo:
     node_id: NodeId | None
     message: Message
     layout: _Layout | None
-    choices: dict[str, frozenset[int]]
     float_signals: tuple[str, ...]
     ranges: dict[str, tuple[float, float]]
     has_counter: bool
@@ -381,8 +380,8 @@ def _catalogue() -> tuple[dict[tuple[str, NodeId | None], _MessageInfo], dict[in
         layout = _Layout(message) if _Layout.compiles(message) else None
         # Only enumerations are closed sets; an unknown parameter id is answered by the
         # drive with UNKNOWN_PARAMETER, not dropped as a bad frame.
-        choices = {s.name: frozenset(int(v) for v in s.choices) for s in message.signals
-                   if s.choices and s.name in _VALUE_TABLES}
+        choices = tuple((s.name, frozenset(int(v) for v in s.choices)) for s in message.signals
+                        if s.choices and s.name in _VALUE_TABLES)
         ranges = {s.name: _signal_range(s) for s in message.signals}
         crc_byte = None if crc is None else crc.start // 8
         by_name = {f.name: f for f in layout.fields} if layout is not None else {}
@@ -394,7 +393,6 @@ def _catalogue() -> tuple[dict[tuple[str, NodeId | None], _MessageInfo], dict[in
             node_id=node,
             message=message,
             layout=layout,
-            choices=choices,
             float_signals=tuple(s.name for s in message.signals if s.is_float),
             ranges=ranges,
             has_counter="counter" in names,
@@ -406,7 +404,7 @@ def _catalogue() -> tuple[dict[tuple[str, NodeId | None], _MessageInfo], dict[in
             counter_field=counter_field,
             crc_seed=_crc_update(_CRC_INIT, message.frame_id.to_bytes(2, "little")),
             crc_positions=tuple(i for i in range(message.length) if i != crc_byte),
-            choice_items=tuple(choices.items()),
+            choice_items=choices,
         )
         by_kind[(kind, node)] = info
         by_id[message.frame_id] = info
@@ -674,8 +672,7 @@ class FrameChecker:
                                     f"CRC 0x{data[crc_byte]:02X}, computed 0x{crc:02X}")
         layout = info.layout
         if layout is not None:
-            payload = int.from_bytes(data, "little")
-            signals = {f.name: f.value(payload) for f in layout.fields}
+            signals = layout.decode(data)
         else:
             try:
                 decoded = info.message.decode(bytes(data), decode_choices=False)

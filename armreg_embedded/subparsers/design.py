@@ -34,7 +34,7 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
                         help="third pole b = this × zd wd (default %(default)g)")
     parser.add_argument("--loop-hz", type=float,
                         help="drive control-loop rate, Hz (default: the drives' power-up rate, "
-                             "dbc.parameters.DEFAULT_LOOP_HZ)")
+                             "dbc.drive_law.DEFAULT_LOOP_HZ)")
     parser.add_argument("--paper-gains", action="store_true",
                         help="download the paper's final gains (eq. 9) instead, for comparison")
     parser.add_argument("--step-test", action="store_true",
