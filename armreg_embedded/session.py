@@ -184,6 +184,12 @@ class Session:
         """The supervisor's state."""
         return self.supervisor.state
 
+    def store_profile(self, profile: Profile) -> None:
+        """Save a new profile (atomically), make it the session's and record it in the log."""
+        profile.save(self.paths.profile)
+        self.profile = profile
+        self.log.profile(profile.to_json())
+
     def position(self, node: NodeId) -> float:
         """Return where a joint is, by its last feedback, deg."""
         feedback = self.drives.clients[node].feedback

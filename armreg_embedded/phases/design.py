@@ -117,9 +117,7 @@ class DesignRunner(PhaseRunner):
             s.verified_gains.add(node)
             profile = profile.with_gains(node, gains)
             s.log.record("/design", DESIGN, s.clock.now(), {"node_id": node, **gains.to_json()})
-        profile.save(s.paths.profile)
-        s.profile = profile
-        s.log.profile(profile.to_json())
+        s.store_profile(profile)
         s.supervisor.finish(f"{source} gains verified and downloaded (read back)")
         return designs
 

@@ -92,9 +92,7 @@ class IdentifyRunner(PhaseRunner):
                 "steps": len(result.per_step),
                 "stepping": "sequential" if sequential else "simultaneous",
                 "plan": next(vars_of(p) for p in plans if p.node_id == node)}))
-        profile.save(s.paths.profile)
-        s.profile = profile
-        s.log.profile(profile.to_json())
+        s.store_profile(profile)
         s.supervisor.finish("identification done, models stored")
         return results
 

@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from armreg_embedded.subparsers.design import design_and_report
-from armreg_embedded.subparsers.identify import add_plan_arguments, plans_from
+from armreg_embedded.subparsers.identify import add_plan_arguments, identify_and_report
 
 if TYPE_CHECKING:
     from armreg_embedded.design import DesignSpec
@@ -58,9 +58,8 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
 def _do_demo(args: argparse.Namespace) -> int:
     from armreg_embedded.design import DesignSpec
     from armreg_embedded.evaluation import evaluate, evaluation_table
-    from armreg_embedded.phases.identify import IdentifyRunner, fit_record
     from armreg_embedded.phases.teach import TeachRunner
-    from armreg_embedded.report import formula_notes, models_table, tracking_table
+    from armreg_embedded.report import tracking_table
     from armreg_embedded.session import DataPaths, Session
     from armreg_embedded.simulator import open_embedded
 
@@ -72,11 +71,7 @@ def _do_demo(args: argparse.Namespace) -> int:
         try:
             session.start()
             pose = [session.position(n) for n in session.drives.nodes]
-            fits = IdentifyRunner(session).run(plans_from(args, session.drives.nodes),
-                                               sequential=not args.simultaneous)
-            print(models_table({n: fit_record(f) for n, f in fits.items()}))
-            print("paper's formula method on the representative steps:")
-            print(formula_notes(fits))
+            identify_and_report(session, args)
             spec = DesignSpec()
             design_and_report(session, spec, paper_gains=False, step_test=True)
             route = TeachRunner(session).run(DEMO_ROUTE)

@@ -16,6 +16,7 @@ from armreg_embedded.subparsers.common import (
 
 if TYPE_CHECKING:
     from armreg_embedded.identify import JointPlan
+    from armreg_embedded.session import Session
 
 
 def _node_values(text: str) -> dict[int, float]:
@@ -84,14 +85,19 @@ def plans_from(args: argparse.Namespace, nodes: tuple[int, ...]) -> tuple[JointP
     return tuple(plans)
 
 
-def _do_identify(args: argparse.Namespace) -> int:
+def identify_and_report(session: Session, args: argparse.Namespace) -> None:
+    """Identify the joints by the command line's plan; print the models and the paper's."""
     from armreg_embedded.phases.identify import IdentifyRunner, fit_record
     from armreg_embedded.report import formula_notes, models_table
 
+    fits = IdentifyRunner(session).run(plans_from(args, session.drives.nodes),
+                                       sequential=not args.simultaneous)
+    print(models_table({n: fit_record(f) for n, f in fits.items()}))
+    print("paper's formula method on the representative steps:")
+    print(formula_notes(fits))
+
+
+def _do_identify(args: argparse.Namespace) -> int:
     with open_session(args) as session:
-        fits = IdentifyRunner(session).run(plans_from(args, session.drives.nodes),
-                                           sequential=not args.simultaneous)
-        print(models_table({n: fit_record(f) for n, f in fits.items()}))
-        print("paper's formula method on the representative steps:")
-        print(formula_notes(fits))
+        identify_and_report(session, args)
     return 0
