@@ -1,0 +1,1 @@
+"""The operator pendant: a Textual app on the terminal (``armreg console``) or a browser."""
