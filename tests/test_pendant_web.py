@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import os
 import re
+import shlex
 import signal
 import socket
 import subprocess
@@ -34,24 +35,6 @@ CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic"
 #: A stand-in pendant for the gate's tests: they check who gets in, not the app (``true``
 #: quits at once; its session lasts as long as the websocket).
 NO_APP = "true"
-#: A stand-in with the pendant's state label until ``armreg console`` exists.
-TINY_PENDANT = '''\
-from textual.app import App, ComposeResult
-from textual.widgets import Static
-
-
-class Tiny(App[None]):
-    BINDINGS = [("space", "estop", "E-stop")]
-
-    def compose(self) -> ComposeResult:
-        yield Static("IDLE", id="state")
-
-    def action_estop(self) -> None:
-        self.query_one("#state", Static).update("ESTOP")
-
-
-Tiny().run()
-'''
 
 
 def with_client(body: Callable[[TestClient], Awaitable[None]]) -> None:
@@ -163,10 +146,9 @@ def served(command: str, log: Path) -> Iterator[tuple[str, subprocess.Popen[byte
 
 
 def pendant_command(tmp_path: Path) -> str:
-    """Return the command of the stand-in pendant, written into ``tmp_path``."""
-    script = tmp_path / "tiny_pendant.py"
-    script.write_text(TINY_PENDANT)
-    return f"{sys.executable} {script}"
+    """Return the command of the terminal pendant on the embedded simulator, in ``tmp_path``."""
+    return shlex.join([sys.executable, "-m", "armreg_embedded", "console",
+                       "--data", str(tmp_path / "data"), "--log-dir", str(tmp_path / "logs")])
 
 
 class Screen:
