@@ -18,7 +18,7 @@ import errno
 import sys
 
 from armreg_embedded import __version__
-from armreg_embedded.subparsers import demo, design, identify, log, playback, teach
+from armreg_embedded.subparsers import console, demo, design, identify, log, playback, teach
 from dbc.errors import ArmregError
 
 #: OS errors that come from the paths and files the user named (a missing or unwritable file,
@@ -35,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     parser.add_argument("--version", action="version", version=f"armreg {__version__}")
     subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for module in (demo, identify, design, teach, playback, log):
+    for module in (demo, identify, design, teach, playback, log, console):
         module.add_subparser(subparsers)
     return parser
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
@@ -125,6 +126,10 @@ class Connection:
         self.simulated = simulated
         self._closed = False
 
+    def in_real_time(self) -> AbstractContextManager[None]:
+        """Run in real time meanwhile: a bus always does; the simulator can run ahead of it."""
+        return nullcontext()
+
     def close(self) -> None:
         """Shut the bus down (idempotent)."""
         if not self._closed:
@@ -142,8 +147,11 @@ class BusError(ArmregError, RuntimeError):
     """The selected bus cannot be opened."""
 
 
-def open_connection(selection: BusSelection) -> Connection:
+def open_connection(selection: BusSelection, paced: bool = False) -> Connection:
     """Open the selected bus; the embedded simulator when nothing is selected.
+
+    The embedded simulator runs in virtual time, as fast as it can, or ``paced`` to the
+    wall clock (a real bus always runs in real time).
 
     Raises
     ------
@@ -153,7 +161,7 @@ def open_connection(selection: BusSelection) -> Connection:
     config = selection.python_can_config()
     if config is None:
         from armreg_embedded.simulator import open_embedded  # the simulator only when asked
-        return open_embedded(selection.plant, selection.hand)
+        return open_embedded(selection.plant, selection.hand, paced)
     if selection.plant is not None or selection.hand is not None:
         raise BusError("--plant and --hand configure the embedded simulator, not a real bus")
     import can

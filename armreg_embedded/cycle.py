@@ -18,6 +18,7 @@ from __future__ import annotations
 import collections
 import enum
 import math
+import threading
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Generic, TypeVar
@@ -187,8 +188,10 @@ class SendPolicy(enum.Enum):
 FeedbackHook = Callable[[NodeId, Feedback], None]
 #: Called with every frame and whether the host sent it (True) or received it.
 FrameHook = Callable[[can.Message, bool], None]
+#: Called once a cycle with the time, s, after the frames are in and before the decision.
+CycleHook = Callable[[Seconds], None]
 
-Hook = TypeVar("Hook", FeedbackHook, FrameHook)
+Hook = TypeVar("Hook", FeedbackHook, FrameHook, CycleHook)
 
 
 class Subscription(Generic[Hook]):
@@ -262,6 +265,8 @@ class HostCycle:
         self._commands: dict[NodeId, SetPoint] = {}
         self._feedback_hooks: list[FeedbackHook] = []
         self._frame_hooks: list[FrameHook] = []
+        self._cycle_hooks: list[CycleHook] = []
+        self._estop_requested = threading.Event()
         self._builder = FrameBuilder()
         self._checker = FrameChecker(protocol.frame_ids(nodes, [f"DRIVE{n}" for n in nodes]))
         self._heartbeat_period = period("HOST_HEARTBEAT")
@@ -280,6 +285,23 @@ class HostCycle:
     def subscribe_frames(self, hook: FrameHook) -> Subscription[FrameHook]:
         """Call ``hook(msg, tx)`` with every frame received and sent until cancelled."""
         return Subscription(self._frame_hooks, hook)
+
+    def subscribe_cycles(self, hook: CycleHook) -> Subscription[CycleHook]:
+        """Call ``hook(now)`` once a cycle, frames in and before the decision, until cancelled."""
+        return Subscription(self._cycle_hooks, hook)
+
+    def request_estop(self) -> None:
+        """Have the E-stop broadcast first thing in the next cycle; safe from any thread.
+
+        Whatever the cycle is being run for (a phase, a start-up step, idling), the frame is
+        on the bus within one cycle of the request.
+        """
+        self._estop_requested.set()
+
+    def send_estop(self) -> None:
+        """Broadcast the E-stop now (from the thread that runs the cycle)."""
+        self._estop_requested.clear()
+        self.send(self.build("ESTOP", None, source=0))
 
     # -- set-points --------------------------------------------------------------------------
 
@@ -370,7 +392,9 @@ class HostCycle:
     # -- the cycle ---------------------------------------------------------------------------
 
     def once(self, decide: Callable[[Seconds], bool]) -> bool:
-        """Run one cycle: receive, ``decide(now)``, and transmit unless it says it is done.
+        """Run one cycle: a requested E-stop, receive, cycle hooks, ``decide(now)``, transmit.
+
+        Transmits unless ``decide`` says it is done.
 
         Parameters
         ----------
@@ -383,8 +407,13 @@ class HostCycle:
         bool
             What ``decide`` returned; nothing was sent when it returned True.
         """
+        if self._estop_requested.is_set():
+            self.send_estop()
         self.receive()
-        if decide(self.clock.now()):
+        now = self.clock.now()
+        for hook in self._cycle_hooks:
+            hook(now)
+        if decide(now):
             return True
         self.transmit()  # what decide() commanded goes out in the same cycle
         return False

@@ -89,8 +89,8 @@ class DriveGroup:
         self.cycle.send(self.cycle.build("COMMAND", node, command=command, mode=mode))
 
     def estop(self) -> None:
-        """Broadcast the E-stop."""
-        self.cycle.send(self.cycle.build("ESTOP", None, source=0))
+        """Broadcast the E-stop now."""
+        self.cycle.send_estop()
 
     # -- running the cycle -------------------------------------------------------------------
 

@@ -42,7 +42,9 @@ class SessionFacts:
 
     def route_missing(self) -> str | None:
         """Return why there is no route to play back, or None."""
-        return None if self._session.route is not None else "no route taught or selected"
+        if self._session.route is None:
+            return "no route taught or selected"
+        return None
 
     def drives_faulted(self) -> str | None:
         """Return which drive still has a fault, or None."""

@@ -281,6 +281,7 @@ class _Samples:
     ref: list[float] = field(default_factory=list)
     taught: list[float] = field(default_factory=list)
     route_t: list[float] = field(default_factory=list)
+    squared: float = 0.0  # sum of the squared errors, for a running RMS
 
 
 class Playback:
@@ -324,16 +325,32 @@ class Playback:
         self._settle_start = 0.0
         self._last: dict[NodeId, float] = {}
         self._stopping = False
+        self.paused = False
+        self.speed = 1.0  # of the prepared trajectory's
 
     # -- operator ----------------------------------------------------------------------------
 
     def pause(self) -> None:
         """Slow down along the path to a standstill."""
+        self.paused = True
         self._clock.target = 0.0
 
     def resume(self) -> None:
-        """Speed up along the path again."""
-        self._clock.target = 1.0
+        """Speed up along the path again, to the speed set."""
+        self.paused = False
+        self._clock.target = self.speed
+
+    def set_speed(self, fraction: float) -> None:
+        """Go along the path at a fraction of the prepared speed, in (0, 1].
+
+        The prepared speed (the override the trajectory was made for) is the fastest the
+        joints' limits were checked for: faster is refused, slower is always within them.
+        """
+        if not 0.0 < fraction <= 1.0:
+            raise PlaybackError(f"speed {fraction:g} of the prepared one is not in (0, 1]")
+        self.speed = fraction
+        if not self.paused and not self._stopping:
+            self._clock.target = fraction
 
     def stop(self) -> None:
         """Slow down along the path, then end the playback where the arm stands."""
@@ -386,6 +403,20 @@ class Playback:
         """True once the goal is reached (or the playback was stopped)."""
         return self.stage is Stage.DONE
 
+    @property
+    def progress(self) -> float:
+        """How much of the route is played, 0…1 (0 while approaching its start)."""
+        if self.stage is Stage.APPROACH:
+            return 0.0
+        if self.stage is Stage.ROUTE:
+            return min(self._clock.tau / self.trajectory.duration, 1.0)
+        return 1.0
+
+    def running_rms(self) -> dict[NodeId, float]:
+        """Return each joint's RMS error against its reference over the route so far, deg."""
+        return {n: math.sqrt(s.squared / len(s.t)) if s.t else math.nan
+                for n, s in self._samples.items()}
+
     def observe(self, node: NodeId, feedback: Feedback) -> TrackingSample | None:
         """Check a feedback sample against the path and keep it for the report.
 
@@ -422,6 +453,7 @@ class Playback:
             samples.ref.append(reference)
             samples.taught.append(taught)
             samples.route_t.append(route_time)
+            samples.squared += error * error
         elif stage is Stage.SETTLE:
             self._check_settled(t)
         return TrackingSample(t, stage.value, feedback.position, reference, taught)

@@ -102,13 +102,14 @@ class Session:
         self.log.profile(self.profile.to_json())
         self.facts = SessionFacts(self)
         self.drives = DriveGroup(connection, host_state=lambda: int(self.supervisor.state))
-        self.hooks = LogHooks(self.log, self.drives.cycle, say)
+        self.hooks = LogHooks(self.log, self.drives.cycle, lambda text: self.say(text))
         self.supervisor = Supervisor(self.facts, self.clock.now, self.hooks.state_change)
         self.verified_gains: set[NodeId] = set()
         self.limits: dict[NodeId, JointLimits] = {}
         self.routes = RouteStore(paths.routes)
         self.route: Route | None = None
         self.discovered = False
+        self._estop_reason: str | None = None  # asked for by another thread, not yet entered
         self._closed = False
 
     # -- lifecycle ---------------------------------------------------------------------------
@@ -221,6 +222,9 @@ class Session:
         cycle = self.drives.cycle
 
         def decide(now: Seconds) -> bool:
+            reason = self.take_estop()
+            if reason is not None:
+                raise PhaseError(f"E-stop: {reason}")
             problem = self.drives.health_problem()
             if problem is not None:
                 self._react(problem)
@@ -234,6 +238,22 @@ class Session:
             cycle.stop_commanding()
             cycle.policy = SendPolicy.ON_CHANGE
 
+    def idle(self, until: Callable[[], bool], timeout: float = PHASE_TIMEOUT) -> None:
+        """Run the host cycle between phases until ``until()`` (or the timeout).
+
+        Heartbeats and feedback go on. In IDLE the drives' health is watched as during a
+        phase: a fault or a lost drive takes the supervisor to FAULT (E-stop to ESTOP).
+        """
+        def decide(now: Seconds) -> bool:
+            self.take_estop()
+            if self.supervisor.state is SupervisorState.IDLE:
+                problem = self.drives.health_problem()
+                if problem is not None:
+                    self._react(problem)
+            return until()
+
+        self.drives.run_until(decide, timeout, None)
+
     def _react(self, problem: str) -> None:
         """Take the supervisor to ESTOP (an E-stop seen by a drive) or FAULT."""
         estopped = [n for n, c in self.drives.clients.items() if c.fault is FaultCode.ESTOP]
@@ -246,9 +266,28 @@ class Session:
     def estop(self, reason: str) -> None:
         """Broadcast the E-stop: every drive stops under control and latches the fault."""
         self.drives.estop()
+        self._enter_estop(reason)
+        self.drives.run_for(0.3)
+
+    def request_estop(self, reason: str) -> None:
+        """Ask for the E-stop from another thread (a pendant's key).
+
+        The cycle broadcasts it first thing in its next run, whatever runs it; the phase
+        running then stops with :class:`PhaseError` and the supervisor goes to ESTOP.
+        """
+        self._estop_reason = reason
+        self.drives.cycle.request_estop()
+
+    def take_estop(self) -> str | None:
+        """Enter ESTOP for an E-stop asked for by :meth:`request_estop`; return its reason."""
+        reason, self._estop_reason = self._estop_reason, None
+        if reason is not None:
+            self._enter_estop(reason)
+        return reason
+
+    def _enter_estop(self, reason: str) -> None:
         self.supervisor.estop(reason)
         self.note("error", f"E-stop: {reason}")
-        self.drives.run_for(0.3)
 
     def reset(self, reason: str) -> None:
         """Reset the drives' latched faults and, once none is left, return to IDLE.

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +29,13 @@ class _VirtualTime:
         self._sim = sim
         self._paced = paced
         self._wall_start = time.monotonic()
+
+    def pace(self, paced: bool) -> bool:
+        """Pace to the wall clock from now on, or stop; return whether it was paced."""
+        was, self._paced = self._paced, paced
+        if paced and not was:
+            self._wall_start = time.monotonic() - self._sim.now
+        return was
 
     def now(self) -> float:
         """Return virtual time, s."""
@@ -54,8 +62,18 @@ class EmbeddedConnection(Connection):
     """
 
     def __init__(self, sim: EmbeddedSimulator, description: str, paced: bool) -> None:
-        super().__init__(sim.host_bus, _VirtualTime(sim, paced), description, simulated=True)
+        self._virtual_time = _VirtualTime(sim, paced)
+        super().__init__(sim.host_bus, self._virtual_time, description, simulated=True)
         self.simulator = sim
+
+    @contextmanager
+    def in_real_time(self) -> Iterator[None]:
+        """Pace the simulator to the wall clock meanwhile (idling need not run ahead)."""
+        was = self._virtual_time.pace(True)
+        try:
+            yield
+        finally:
+            self._virtual_time.pace(was)
 
     def true_angles(self, index: int, times: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """Return the true angle of joint ``index`` (route column order) at session times, deg."""

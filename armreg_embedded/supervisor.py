@@ -236,6 +236,20 @@ class Supervisor:
         """The current state."""
         return self._state
 
+    def refusal(self, trigger: str) -> str | None:
+        """Return why ``trigger`` would be refused now (one line), or None if it would fire.
+
+        Asks the same table and guards as firing it, and changes nothing.
+        """
+        for spec in TRANSITIONS:
+            if spec["trigger"] == trigger and self._state in spec["source"]:
+                for guard in spec["conditions"]:
+                    reason: str | None = getattr(self._facts, guard.fact)()
+                    if reason is not None:
+                        return reason
+                return None
+        return f"not allowed from {self._state.name}"
+
     def identify(self, reason: str) -> None:
         """Start identification (guard: drives ready).
 

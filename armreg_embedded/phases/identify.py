@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from typing import Any
 
 from armreg_embedded.cycle import SetPoint
@@ -24,14 +24,15 @@ from dbc.typechecking import NodeId, Seconds
 class IdentifyRunner(PhaseRunner):
     """Runs the identification on a session."""
 
-    def run(self, plans: Iterable[JointPlan] | None = None,
-            sequential: bool = True) -> dict[NodeId, FitResult]:
+    def run(self, plans: Iterable[JointPlan] | None = None, sequential: bool = True,
+            on_step: Callable[[RecordedStep], None] | None = None) -> dict[NodeId, FitResult]:
         """Run the identification and store the models in the profile.
 
         Sequential (the paper's way) steps one joint at a time while the drives of the other
         planned joints hold theirs where they were, under their P loops; otherwise every
         joint steps at once, each under its own drive's loop (faster, but on an arm whose
         joints couple each response then carries the others' reaction torques).
+        ``on_step`` is told of every step as it is recorded (a pendant's progress).
 
         Raises
         ------
@@ -66,6 +67,8 @@ class IdentifyRunner(PhaseRunner):
             def step(now: Seconds, run: Identification = run) -> bool:
                 for recorded in run.step(now):
                     self._log_step(recorded, now)
+                    if on_step is not None:
+                        on_step(recorded)
                 drives.cycle.command({**hold, **run.setpoints()})
                 return run.done
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from armreg_embedded.phases import PhaseRunner
@@ -22,16 +22,46 @@ class JogMove:
     seconds: float
 
 
+#: A teach by jogging asks its source every cycle, with the time, s, and the jogger, to press
+#: or release joints; the source returns True once the teach is over.
+JogSource = Callable[[Seconds, Jogger], bool]
+
+
+class ScriptedJog:
+    """A jog source making given moves one after the other, each once the last has stopped."""
+
+    def __init__(self, moves: Sequence[JogMove]) -> None:
+        self._moves = list(moves)
+        self._begin: float | None = None
+
+    def __call__(self, now: Seconds, jogger: Jogger) -> bool:
+        """Press, hold and release the moves in turn; True once all are made."""
+        if not self._moves:
+            return True
+        move = self._moves[0]
+        if self._begin is None:
+            self._begin = now
+            jogger.press(move.node_id, move.direction)
+        if now - self._begin >= move.seconds:
+            jogger.release(move.node_id)
+            if not jogger.moving:
+                self._moves.pop(0)
+                self._begin = None
+        return False
+
+
 class TeachRunner(PhaseRunner):
     """Teaches routes on a session."""
 
-    def run(self, name: str, jog: Sequence[JogMove] | None = None,
-            max_duration: float = 600.0) -> Route:
+    def run(self, name: str, jog: Sequence[JogMove] | JogSource | None = None,
+            max_duration: float = 600.0, stop: Callable[[], bool] | None = None) -> Route:
         """Record a route by lead-through (``jog`` None) or by jogging, and store it.
 
         Lead-through puts the drives in FREE and ends when the arm has moved and then been
-        still for a second (or after ``max_duration``, s). Jogging moves each listed joint at
-        the teach speed for its time, one after the other, the drives holding between moves.
+        still for a second, when ``stop()`` says so, or after ``max_duration``, s. Jogging
+        holds the joints and moves them at the teach speed as ``jog`` says: listed moves one
+        after the other, or a source asked every cycle (a pendant's keys); it ends when the
+        source says so and the arm is still.
         """
         s = self.session
         drives = s.drives
@@ -43,11 +73,12 @@ class TeachRunner(PhaseRunner):
             if jog is None:
                 drives.bring_to(drives.nodes, PowerState.ENABLED, DriveMode.FREE)
                 s.note("info", "drives compliant: move the arm along the route")
-                s.run(lambda now: recorder.travel() > 1.0
-                      and recorder.still_since(now, STILL_TIME, STILL_BAND),
+                s.run(lambda now: (stop is not None and stop()) or (
+                      recorder.travel() > 1.0
+                      and recorder.still_since(now, STILL_TIME, STILL_BAND)),
                       timeout=max_duration)
             else:
-                self._jog(jog)
+                self._jog(jog if callable(jog) else ScriptedJog(jog))
         self._hold()
         period = drives.read_param(drives.nodes[0], "feedback_period")
         route = recorder.route(name, period, {
@@ -61,23 +92,19 @@ class TeachRunner(PhaseRunner):
                             f"{route.duration:.2f} s, stored")
         return route
 
-    def _jog(self, moves: Sequence[JogMove]) -> None:
+    def _jog(self, source: JogSource) -> None:
         s = self.session
         nodes = s.drives.nodes
         s.drives.bring_to(nodes, PowerState.ENABLED, DriveMode.POSITION)
         jogger = Jogger({n: s.position(n) for n in nodes},
                         {n: (s.limits[n].min_deg, s.limits[n].max_deg) for n in nodes})
-        for move in moves:
-            begin = s.clock.now()
-            jogger.press(move.node_id, move.direction)
 
-            def jog_step(now: Seconds, begin: float = begin, move: JogMove = move) -> bool:
-                if now - begin >= move.seconds:
-                    jogger.release(move.node_id)
-                s.drives.cycle.command(jogger.step(now))
-                return now - begin >= move.seconds and not jogger.moving
+        def step(now: Seconds) -> bool:
+            over = source(now, jogger)
+            s.drives.cycle.command(jogger.step(now))
+            return over and not jogger.moving
 
-            s.run(jog_step)
+        s.run(step)
         end = s.clock.now()
         s.run(lambda now: now - end >= STILL_TIME)  # hold still: the route ends at rest
 

@@ -31,6 +31,11 @@ def positive_float(text: str) -> float:
     return value
 
 
+def step_sizes(text: str) -> tuple[float, ...]:
+    """Parse identification step sizes, deg: ``5,10,20``, each finite and > 0."""
+    return tuple(positive_float(v) for v in text.split(","))
+
+
 def unknown_joints(option: str, named: Iterable[int], nodes: Sequence[int]) -> str | None:
     """Return one line on the joints an option names that are not on the bus, or None."""
     unknown = sorted(set(named) - set(nodes))

@@ -11,6 +11,7 @@ from armreg_embedded.subparsers.common import (
     add_bus_arguments,
     open_session,
     positive_float,
+    step_sizes,
     unknown_joints,
 )
 
@@ -27,11 +28,6 @@ def _node_values(text: str) -> dict[int, float]:
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected NODE=VALUE[,NODE=VALUE…], got {text!r}")\
             from None
-
-
-def _steps(text: str) -> tuple[float, ...]:
-    """Parse step sizes, deg: ``5,10,20``, each finite and > 0."""
-    return tuple(positive_float(v) for v in text.split(","))
 
 
 #: The paper's step sizes as the help shows them: 5,10,…,50.
@@ -58,7 +54,8 @@ def add_plan_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--hold-gain", type=_node_values, default={},
                         help="P gain per joint, V/deg, that holds it while another joint "
                              "steps (default: its P gain, as the paper)")
-    parser.add_argument("--steps", type=_steps, help=f"step sizes, deg (default {_PAPER_STEPS})")
+    parser.add_argument("--steps", type=step_sizes,
+                        help=f"step sizes, deg (default {_PAPER_STEPS})")
     parser.add_argument("--simultaneous", action="store_true",
                         help="all joints step together, each under its own drive's P loop "
                              "(default, as the paper: one joint at a time, the others held)")

@@ -1,0 +1,196 @@
+"""The pendant driven by its keys (Textual's Pilot) on the embedded simulated arm."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import pytest
+from textual.app import App
+from textual.pilot import Pilot
+from textual.widgets import RichLog
+
+from armreg_embedded.connection import BusSelection, open_connection
+from armreg_embedded.pendant.app import PendantApp
+from armreg_embedded.pendant.controller import PendantController
+from armreg_embedded.profile import Profile
+from armreg_embedded.route import RouteStore
+from armreg_embedded.session import DataPaths
+from armreg_embedded.subparsers.console import session_on
+from armreg_embedded.supervisor import SupervisorState
+from dbc.protocol import FaultCode, PowerState
+
+#: One step size: the pendant's keys, not the identification's accuracy, are under test.
+STEPS = (10.0,)
+
+
+def pendant(root: Path) -> tuple[PendantApp, PendantController, Callable[[], None]]:
+    """A pendant on the embedded simulator in virtual time (as fast as it goes)."""
+    connection = open_connection(BusSelection(), paced=False)
+    paths = DataPaths.under(root)
+    controller = PendantController(lambda: session_on(connection, paths), STEPS)
+    return PendantApp(controller), controller, connection.close
+
+
+async def until(pilot: Pilot[None], holds: Callable[[], bool], what: str,
+                timeout: float = 60.0) -> None:
+    """Let the app run until ``holds()`` (the screen refreshes meanwhile)."""
+    end = time.monotonic() + timeout
+    while not holds():
+        assert time.monotonic() < end, f"timed out waiting for {what}: {log_text(pilot.app)}"
+        await pilot.pause(0.05)
+    await pilot.pause(0.15)  # one more refresh of the screen
+
+
+async def press(pilot: Pilot[None], *keys: str) -> None:
+    """Press keys as the terminal would, without Pilot's wait for an idle process.
+
+    ``Pilot.press`` waits up to a second per key for the process to go idle, which it
+    never does while the simulated arm runs: the keys go in through ``App.simulate_key``.
+    """
+    for key in keys:
+        pilot.app.simulate_key(key)
+        await pilot.pause(0.05)
+
+
+def log_text(app: App[None]) -> str:
+    return "\n".join(line.text for line in app.query_one(RichLog).lines)
+
+
+@dataclass
+class Cycle:
+    """What the whole cycle, driven by keys, left and showed."""
+
+    root: Path
+    states: list[SupervisorState] = field(default_factory=list)
+    refused_before_models: str = ""
+    progress_seen: list[str] = field(default_factory=list)
+    log: str = ""
+    closed_by_q: bool = False
+
+
+def finished(controller: PendantController, reason: str) -> bool:
+    """Whether a phase has returned to IDLE with a reason saying ``reason``, its job over."""
+    session = controller.session
+    return session is not None and controller.view.job is None and any(
+        c.dest is SupervisorState.IDLE and reason in c.reason for c in session.supervisor.history)
+
+
+def ready(controller: PendantController) -> bool:
+    return (controller.session is not None and controller.session.discovered
+            and bool(controller.view.drives))
+
+
+@pytest.fixture(scope="module")
+def cycle(tmp_path_factory: pytest.TempPathFactory) -> Cycle:
+    """Identify → design → teach → playback, each started by its key, on one pendant."""
+    seen = Cycle(tmp_path_factory.mktemp("pendant"))
+    app, controller, close = pendant(seen.root)
+    watching = threading.Event()
+
+    def watch() -> None:  # the progress line as the screen gets it, from beside the screen
+        while not watching.wait(0.02):
+            progress = controller.view.progress
+            if progress and progress not in seen.progress_seen[-1:]:
+                seen.progress_seen.append(progress)
+
+    async def drive() -> None:
+        async with app.run_test(size=(100, 30)) as pilot:
+            await until(pilot, lambda: ready(controller), "the drives")
+            await press(pilot, "d")  # no models yet: refused, and the screen says why
+            await pilot.pause(0.2)
+            seen.refused_before_models = log_text(app)
+            for keys, outcome in ((["i"], "models stored"), (["d"], "step test of joint 3"),
+                                  (["t", "enter"], "taught"), (["p"], "playback of")):
+                await press(pilot, *keys)
+                await until(pilot, lambda outcome=outcome: finished(controller, outcome),
+                            f"{keys} to end")
+            seen.log = log_text(app)
+            assert controller.session is not None
+            seen.states = [c.dest for c in controller.session.supervisor.history]
+            await press(pilot, "q")
+
+
+    watcher = threading.Thread(target=watch, daemon=True)
+    watcher.start()
+    try:
+        asyncio.run(drive())
+        seen.closed_by_q = not controller.running
+    finally:
+        watching.set()
+        controller.close()
+        close()
+    return seen
+
+
+def test_the_whole_cycle_runs_from_the_keys(cycle: Cycle) -> None:
+    phases = [SupervisorState.IDENTIFY, SupervisorState.DESIGN, SupervisorState.TEACH,
+              SupervisorState.PLAYBACK]
+    seen = [s for s in cycle.states if s is not SupervisorState.IDLE]
+    assert list(dict.fromkeys(seen)) == phases, cycle.states
+    profile = Profile.load(DataPaths.under(cycle.root).profile)
+    assert all(profile.model(n) is not None and profile.gains(n) is not None for n in (1, 2, 3))
+    assert RouteStore(DataPaths.under(cycle.root).routes).names() == ["route-1"]
+    for text in ("IDLE -> IDENTIFY", "identification done", "step 30 deg: overshoot",
+                 "route 'route-1' taught", "playback 'route-1': RMS", "PLAYBACK -> IDLE"):
+        assert text in cycle.log, text
+    progress = " | ".join(cycle.progress_seen)
+    for text in ("joint 1 step 1/2", "design: step test", "teach 'route-1' lead-through",
+                 "playback 'route-1' route"):
+        assert text in progress, text
+
+
+def test_q_stops_and_disables_the_drives_before_it_quits(cycle: Cycle) -> None:
+    assert cycle.closed_by_q
+    logs = list(DataPaths.under(cycle.root).logs.glob("*.mcap"))
+    assert len(logs) == 1 and not list(cycle.root.rglob("*.active"))
+
+
+def test_a_forbidden_key_does_nothing_and_says_why(cycle: Cycle) -> None:
+    assert "refused: no identified model for joint(s) [1, 2, 3]" in cycle.refused_before_models
+    assert cycle.states[0] is SupervisorState.IDENTIFY  # the refused key changed nothing
+
+
+def test_estop_during_playback_stops_every_drive_and_the_screen_says_so(cycle: Cycle) -> None:
+    app, controller, close = pendant(cycle.root)
+    sent: list[float] = []
+
+    async def drive() -> None:
+        async with app.run_test(size=(100, 30)) as pilot:
+            await until(pilot, lambda: ready(controller), "the drives")
+            session = controller.session
+            assert session is not None
+            session.drives.cycle.subscribe_frames(
+                lambda msg, tx: sent.append(session.clock.now())
+                if tx and msg.arbitration_id == 0 else None)
+            await press(pilot, "g")  # the profile's gains, downloaded and read back
+            await until(pilot, lambda: controller.view.job is None and bool(
+                session.verified_gains), "the gains")
+            await press(pilot, "s", "enter")  # pick the stored route
+            await until(pilot, lambda: controller.view.route == "route-1", "the pick")
+            await press(pilot, "p")
+            await until(pilot, lambda: " route " in controller.view.progress, "the route")
+            await press(pilot, "space")
+            await until(pilot, lambda: controller.view.state is SupervisorState.ESTOP
+                        and all(c.state is PowerState.FAULT
+                                for c in session.drives.clients.values()), "the E-stop")
+            assert str(app.query_one("#state").render()) == "ESTOP"
+            assert "E-stop key on the pendant" in str(app.query_one("#fault").render())
+            assert all(c.fault is FaultCode.ESTOP for c in session.drives.clients.values())
+            await press(pilot, "p")  # refused in ESTOP
+            await pilot.pause(0.2)
+            assert "refused: not allowed from ESTOP" in log_text(app)
+            await press(pilot, "r")
+            await until(pilot, lambda: controller.view.state is SupervisorState.IDLE, "reset")
+            assert "⚠" not in str(app.query_one("#fault").render())
+
+    try:
+        asyncio.run(drive())
+    finally:
+        controller.close()
+        close()
+    assert len(sent) == 1  # one E-stop frame for one key
