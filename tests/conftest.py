@@ -20,12 +20,12 @@ from firmware_sim.hand import HandRoute
 from firmware_sim.plant import IDEAL_PLANT, PlantConfig, load_plant
 
 #: The modules of the second worker; every other module runs on the first. Chosen by the
-#: modules' measured times on a fresh clone (``pytest -v --durations=0``: the first worker
-#: has the log and demo modules and test_quality's cold mypy run, about 112 s; the second
-#: the session, playback and real-time ones and some short ones, about 112 s).
+#: modules' measured times (``pytest --durations=0``, summed per module): the first worker
+#: has the log, demo and web-pendant modules and test_quality's cold mypy run; the second
+#: the session, playback, real-time and pendant ones and some short ones.
 SECOND_WORKER = frozenset({"test_session", "test_playback", "test_realtime", "test_mcap_log",
                            "test_fit", "test_arm", "test_plant", "test_hand", "test_drive",
-                           "test_design", "test_protocol_doc"})
+                           "test_design", "test_protocol_doc", "test_pendant"})
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

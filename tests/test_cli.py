@@ -88,7 +88,7 @@ def test_the_parser_and_every_help_load_no_numerical_stack() -> None:
     """))
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout.splitlines()[-1])
-    assert report["helps"] == 12  # armreg, its six commands, the five log actions
+    assert report["helps"] == 13  # armreg, its seven commands, the five log actions
     assert report["loaded"] == []
 
 

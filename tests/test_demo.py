@@ -28,11 +28,12 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> Demo:
     lines: list[str] = []
     capture.setattr("builtins.print", lambda *a, **k: lines.append(" ".join(map(str, a))))
     try:
-        # Three of the paper's ten step amplitudes (its representative 30 deg among them):
-        # the whole demo as shipped, on the default arm, in half the time; the figures of
-        # the full plan are what `armreg demo` prints (docs/method.md).
+        # One of the paper's ten step amplitudes, its representative 30 deg: the whole demo
+        # as shipped, on the default arm, in a third of the time (the full plan runs in
+        # test_session); the figures of the full plan are what `armreg demo` prints
+        # (docs/method.md).
         code = main(["demo", "--log-dir", str(folder), "--json", str(folder / "demo.json"),
-                     "--steps", "10,30,50"])
+                     "--steps", "30"])
     finally:
         capture.undo()
     assert code == 0

@@ -8,6 +8,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import pytest
 from textual.app import App
@@ -19,13 +20,16 @@ from armreg_embedded.pendant.app import PendantApp
 from armreg_embedded.pendant.controller import PendantController
 from armreg_embedded.profile import Profile
 from armreg_embedded.route import RouteStore
-from armreg_embedded.session import DataPaths
+from armreg_embedded.session import DataPaths, Session
 from armreg_embedded.subparsers.console import session_on
 from armreg_embedded.supervisor import SupervisorState
+from dbc import protocol
 from dbc.protocol import FaultCode, PowerState
 
 #: One step size: the pendant's keys, not the identification's accuracy, are under test.
 STEPS = (10.0,)
+
+ESTOP_ID = protocol.frame_id("ESTOP")
 
 
 def pendant(root: Path) -> tuple[PendantApp, PendantController, Callable[[], None]]:
@@ -71,6 +75,7 @@ class Cycle:
     progress_seen: list[str] = field(default_factory=list)
     log: str = ""
     closed_by_q: bool = False
+    estop: dict[str, Any] = field(default_factory=dict)
 
 
 def finished(controller: PendantController, reason: str) -> bool:
@@ -110,10 +115,42 @@ def cycle(tmp_path_factory: pytest.TempPathFactory) -> Cycle:
                 await until(pilot, lambda outcome=outcome: finished(controller, outcome),
                             f"{keys} to end")
             seen.log = log_text(app)
-            assert controller.session is not None
-            seen.states = [c.dest for c in controller.session.supervisor.history]
+            session = controller.session
+            assert session is not None
+            seen.states = [c.dest for c in session.supervisor.history]
+            await estop_mid_playback(pilot, session)
             await press(pilot, "q")
 
+
+    async def estop_mid_playback(pilot: Pilot[None], session: Session) -> None:
+        frames: list[float] = []
+        session.drives.cycle.subscribe_frames(
+            lambda msg, tx: frames.append(session.clock.now())
+            if tx and msg.arbitration_id == ESTOP_ID else None)
+        await press(pilot, "p")
+        await until(pilot, lambda: " route " in controller.view.progress, "the route")
+        key_seen: list[float] = []
+        original = controller.estop  # the key is timed on the session's clock
+
+        def timed() -> None:
+            key_seen.append(session.clock.now())
+            original()
+
+        controller.estop = timed  # type: ignore[method-assign]
+        await press(pilot, "space")
+        await until(pilot, lambda: controller.view.state is SupervisorState.ESTOP and all(
+            c.state is PowerState.FAULT for c in session.drives.clients.values()), "the E-stop")
+        seen.estop.update({
+            "state on screen": str(app.query_one("#state").render()),
+            "fault on screen": str(app.query_one("#fault").render()),
+            "drives": [(c.state, c.fault) for c in session.drives.clients.values()],
+            "frames": len(frames), "key to frame s": frames[0] - key_seen[0]})
+        await press(pilot, "p")  # refused in ESTOP
+        seen.estop["log"] = log_text(app)
+        await press(pilot, "r")
+        await until(pilot, lambda: controller.view.state is SupervisorState.IDLE, "the reset")
+        seen.estop["state after reset"] = controller.view.state
+        seen.estop["fault after reset"] = str(app.query_one("#fault").render())
 
     watcher = threading.Thread(target=watch, daemon=True)
     watcher.start()
@@ -156,41 +193,14 @@ def test_a_forbidden_key_does_nothing_and_says_why(cycle: Cycle) -> None:
 
 
 def test_estop_during_playback_stops_every_drive_and_the_screen_says_so(cycle: Cycle) -> None:
-    app, controller, close = pendant(cycle.root)
-    sent: list[float] = []
-
-    async def drive() -> None:
-        async with app.run_test(size=(100, 30)) as pilot:
-            await until(pilot, lambda: ready(controller), "the drives")
-            session = controller.session
-            assert session is not None
-            session.drives.cycle.subscribe_frames(
-                lambda msg, tx: sent.append(session.clock.now())
-                if tx and msg.arbitration_id == 0 else None)
-            await press(pilot, "g")  # the profile's gains, downloaded and read back
-            await until(pilot, lambda: controller.view.job is None and bool(
-                session.verified_gains), "the gains")
-            await press(pilot, "s", "enter")  # pick the stored route
-            await until(pilot, lambda: controller.view.route == "route-1", "the pick")
-            await press(pilot, "p")
-            await until(pilot, lambda: " route " in controller.view.progress, "the route")
-            await press(pilot, "space")
-            await until(pilot, lambda: controller.view.state is SupervisorState.ESTOP
-                        and all(c.state is PowerState.FAULT
-                                for c in session.drives.clients.values()), "the E-stop")
-            assert str(app.query_one("#state").render()) == "ESTOP"
-            assert "E-stop key on the pendant" in str(app.query_one("#fault").render())
-            assert all(c.fault is FaultCode.ESTOP for c in session.drives.clients.values())
-            await press(pilot, "p")  # refused in ESTOP
-            await pilot.pause(0.2)
-            assert "refused: not allowed from ESTOP" in log_text(app)
-            await press(pilot, "r")
-            await until(pilot, lambda: controller.view.state is SupervisorState.IDLE, "reset")
-            assert "⚠" not in str(app.query_one("#fault").render())
-
-    try:
-        asyncio.run(drive())
-    finally:
-        controller.close()
-        close()
-    assert len(sent) == 1  # one E-stop frame for one key
+    estop = cycle.estop
+    assert estop["state on screen"] == "ESTOP"
+    assert "E-stop key on the pendant" in estop["fault on screen"]
+    assert estop["drives"] == [(PowerState.FAULT, FaultCode.ESTOP)] * 3
+    assert estop["frames"] == 1  # one E-stop frame for one key
+    # The frame went out in the cycle after the key, not later: within one host cycle of
+    # session time after the key was seen (the drives' clocks run on session time).
+    assert 0.0 <= estop["key to frame s"] <= 0.0021
+    assert "refused: not allowed from ESTOP" in estop["log"]
+    assert estop["state after reset"] is SupervisorState.IDLE
+    assert "⚠" not in estop["fault after reset"]

@@ -181,16 +181,20 @@ def test_route_store_round_trip_and_bad_files(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("name", sorted(PLANT_P_GAINS))
-def test_other_arms_play_a_taught_weld_seam_within_a_tenth_of_a_degree(
+def test_other_arms_are_identified_and_play_a_taught_weld_seam_within_a_tenth_of_a_degree(
         name: str, tmp_path: Path) -> None:
     plant_file = PLANTS / f"{name}.toml"
     with open_embedded(plant_file, WELD_SEAM) as connection, \
             Session(connection, DataPaths.under(tmp_path)) as session:
         session.start()
-        # Three amplitudes are enough here: test_session checks the full plan on these arms.
+        # Three of the paper's amplitudes: test_session runs the full plan on the default arm.
         plans = [replace(p, p_gain=g, steps_deg=(10.0, 30.0, 50.0))
                  for p, g in zip(paper_plan((1, 2, 3)), PLANT_P_GAINS[name], strict=True)]
-        IdentifyRunner(session).run(plans)
+        fits = IdentifyRunner(session).run(plans)
+        for joint in load_plant(plant_file).joints:
+            model = fits[joint.node_id].require()
+            assert pytest.approx(joint.K, rel=0.03) == model.K, (name, joint.node_id)
+            assert model.a == pytest.approx(joint.a, rel=0.03), (name, joint.node_id)
         DesignRunner(session).run(PLANT_SPECS[name])
         TeachRunner(session).run("seam")
         playback = PlaybackRunner(session)

@@ -148,6 +148,8 @@ class PendantApp(App[None]):
     """
 
     TITLE = "armreg pendant"
+    #: Every command is a key: the footer's room is theirs.
+    ENABLE_COMMAND_PALETTE = False
     CSS = """
     Screen { layout: vertical; }
     #top { height: 3; }
@@ -156,7 +158,7 @@ class PendantApp(App[None]):
     #state.phase { background: $primary-darken-1; }
     #state.fault { background: $error-darken-1; }
     #state.estop { background: $error; text-style: bold reverse; }
-    #status { padding: 0 1; height: 3; }
+    #status { width: 1fr; padding: 0 1; height: 3; }
     #drives { height: 4; }
     #joints { height: 7; }
     .joint { border: round $panel-lighten-2; width: 1fr; height: 7; }
@@ -188,8 +190,8 @@ class PendantApp(App[None]):
         Binding("s", "pick_route", "route"),
         Binding("p", "play", "play/pause"),
         Binding("x", "stop", "stop"),
-        Binding("plus", "override(1)", "+", key_display="+"),
-        Binding("minus", "override(-1)", "-", key_display="-"),
+        Binding("plus", "override(1)", "speed", key_display="+-"),
+        Binding("minus", "override(-1)", "slower", show=False),
         Binding("r", "job('reset')", "reset"),
         Binding("a", "acknowledge", "ack", show=False),
         Binding("question_mark", "help", "help", key_display="?"),
