@@ -25,7 +25,8 @@ from firmware_sim.plant import IDEAL_PLANT, PlantConfig, load_plant
 #: the session, playback, real-time and pendant ones and some short ones.
 SECOND_WORKER = frozenset({"test_session", "test_playback", "test_realtime", "test_mcap_log",
                            "test_fit", "test_arm", "test_plant", "test_hand", "test_drive",
-                           "test_design", "test_protocol_doc", "test_pendant"})
+                           "test_design", "test_protocol_doc", "test_pendant",
+                           "test_pendant_screen"})
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:

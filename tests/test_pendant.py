@@ -6,7 +6,7 @@ import asyncio
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +16,7 @@ from textual.pilot import Pilot
 from textual.widgets import RichLog
 
 from armreg_embedded.connection import BusSelection, open_connection
+from armreg_embedded.identify import JointPlan, paper_plan
 from armreg_embedded.pendant.app import PendantApp
 from armreg_embedded.pendant.controller import PendantController
 from armreg_embedded.profile import Profile
@@ -32,11 +33,15 @@ STEPS = (10.0,)
 ESTOP_ID = protocol.frame_id("ESTOP")
 
 
+def plans(nodes: tuple[int, ...]) -> tuple[JointPlan, ...]:
+    return tuple(replace(p, steps_deg=STEPS) for p in paper_plan(nodes))
+
+
 def pendant(root: Path) -> tuple[PendantApp, PendantController, Callable[[], None]]:
-    """A pendant on the embedded simulator in virtual time (as fast as it goes)."""
+    """A pendant on the default arm in virtual time (as fast as it goes)."""
     connection = open_connection(BusSelection(), paced=False)
     paths = DataPaths.under(root)
-    controller = PendantController(lambda: session_on(connection, paths), STEPS)
+    controller = PendantController(lambda: session_on(connection, paths), plans)
     return PendantApp(controller), controller, connection.close
 
 
@@ -172,7 +177,7 @@ def test_the_whole_cycle_runs_from_the_keys(cycle: Cycle) -> None:
     profile = Profile.load(DataPaths.under(cycle.root).profile)
     assert all(profile.model(n) is not None and profile.gains(n) is not None for n in (1, 2, 3))
     assert RouteStore(DataPaths.under(cycle.root).routes).names() == ["route-1"]
-    for text in ("IDLE -> IDENTIFY", "identification done", "step 30 deg: overshoot",
+    for text in ("IDLE -> IDENTIFY", "identification done", "joint 3 step",
                  "route 'route-1' taught", "playback 'route-1': RMS", "PLAYBACK -> IDLE"):
         assert text in cycle.log, text
     progress = " | ".join(cycle.progress_seen)

@@ -18,7 +18,7 @@ import math
 import threading
 import time
 import traceback
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, replace
 
@@ -209,14 +209,18 @@ class PendantController:
     open_session : callable
         Opens the session (on the worker thread, which then owns it); a context manager
         yielding a session not started yet.
-    steps_deg : sequence of float or None
-        Identification step sizes, deg (the paper's plan when None).
+    plans : callable or None
+        Returns the identification plan for the drives found (the paper's when None).
+    sequential : bool
+        Identify one joint at a time, the others held (the paper's way), or all at once.
     """
 
     def __init__(self, open_session: Callable[[], AbstractContextManager[Session]],
-                 steps_deg: Sequence[float] | None = None) -> None:
+                 plans: Callable[[tuple[NodeId, ...]], tuple[JointPlan, ...]] = paper_plan,
+                 sequential: bool = True) -> None:
         self._open_session = open_session
-        self._steps = tuple(steps_deg) if steps_deg is not None else None
+        self._plans = plans
+        self._sequential = sequential
         self.view = PendantView()
         self.session: Session | None = None
         self.error: str | None = None
@@ -464,17 +468,11 @@ class PendantController:
 
     # -- jobs (worker thread) ------------------------------------------------------------------
 
-    def _plans(self, session: Session) -> tuple[JointPlan, ...]:
-        plans = paper_plan(session.drives.nodes)
-        if self._steps is None:
-            return plans
-        return tuple(replace(p, steps_deg=self._steps) for p in plans)
-
     def _identify(self, session: Session) -> None:
         from armreg_embedded.fit import formula_estimate
         from armreg_embedded.phases.identify import IdentifyRunner
 
-        plans = self._plans(session)
+        plans = self._plans(session.drives.nodes)
         done: dict[NodeId, int] = {p.node_id: 0 for p in plans}
         planned = {p.node_id: 2 * len(p.steps_deg) for p in plans}
         last = ""
@@ -489,7 +487,7 @@ class PendantController:
 
         self._progress = lambda: "identify " + ", ".join(
             f"joint {n} step {done[n]}/{planned[n]}" for n in planned) + last
-        fits = IdentifyRunner(session).run(plans, on_step=on_step)
+        fits = IdentifyRunner(session).run(plans, self._sequential, on_step)
         for node, fit in sorted(fits.items()):
             model = fit.require()
             session.note("info", f"joint {node}: K = {model.K:.1f} deg/s²/V, "
@@ -498,13 +496,14 @@ class PendantController:
 
     def _design(self, session: Session) -> None:
         from armreg_embedded.phases.design import DesignRunner
-        from armreg_embedded.subparsers.design import LARGE_STEP
 
         runner = DesignRunner(session)
         self._progress = lambda: "design: pole placement, verification, download"
         designs = runner.run()
-        tests = [(n, a) for n, d in sorted(designs.items())
-                 for a in (0.75 * d.verification.max_linear_step_deg, LARGE_STEP)]
+        # One step per joint inside its linear range, where the spec holds (a larger step
+        # saturates the output: `armreg design --step-test` shows that one too).
+        tests = [(n, 0.75 * d.verification.max_linear_step_deg)
+                 for n, d in sorted(designs.items())]
         for k, (node, amplitude) in enumerate(tests, 1):
             line = f"design: step test {k}/{len(tests)}, joint {node}, {amplitude:.3g} deg"
             self._progress = functools.partial(str, line)

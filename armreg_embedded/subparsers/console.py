@@ -10,7 +10,8 @@ from contextlib import contextmanager
 from typing import TYPE_CHECKING
 
 from armreg_embedded.connection import BusSelection, open_connection
-from armreg_embedded.subparsers.common import add_bus_arguments, step_sizes
+from armreg_embedded.subparsers.common import add_bus_arguments
+from armreg_embedded.subparsers.identify import add_plan_arguments, plans_from
 
 if TYPE_CHECKING:
     from armreg_embedded.connection import Connection
@@ -31,8 +32,7 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
                     "simulated arm runs in real time unless --virtual. --web serves the same "
                     "pendant to one browser at a time, behind a fresh token.")
     add_bus_arguments(parser)
-    parser.add_argument("--steps", type=step_sizes,
-                        help="identification step sizes, deg (default the paper's)")
+    add_plan_arguments(parser)
     parser.add_argument("--virtual", action="store_true",
                         help="run the embedded simulator as fast as it goes, not in real time")
     web = parser.add_argument_group("web", "the pendant in a browser (the tablet pendant)")
@@ -48,15 +48,16 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
 def pendant_command(args: argparse.Namespace) -> str:
     """Return the shell command of the terminal pendant the web pendant serves."""
     options: list[str] = []
-    for name in ("interface", "channel", "bitrate", "plant", "hand", "data", "log_dir",
-                 "steps"):
-        value = getattr(args, name)
-        if value is None:
-            continue
-        text = ",".join(f"{v:g}" for v in value) if name == "steps" else str(value)
-        options += [f"--{name.replace('_', '-')}", text]
-    if args.virtual:
-        options.append("--virtual")
+    for name in ("interface", "channel", "bitrate", "plant", "hand", "data", "log_dir"):
+        if (value := getattr(args, name)) is not None:
+            options += [f"--{name.replace('_', '-')}", str(value)]
+    if args.steps:
+        options += ["--steps", ",".join(f"{v:g}" for v in args.steps)]
+    for name in ("p_gain", "hold_gain"):
+        if values := getattr(args, name):
+            options += [f"--{name.replace('_', '-')}",
+                        ",".join(f"{n}={v:g}" for n, v in values.items())]
+    options += [f"--{flag}" for flag in ("virtual", "simultaneous") if getattr(args, flag)]
     return shlex.join([sys.executable, "-m", "armreg_embedded", "console", *options])
 
 
@@ -85,7 +86,9 @@ def _do_console(args: argparse.Namespace) -> int:
     paths = DataPaths.under(args.data, args.log_dir)
     # The bus is opened here, so that a wrong one is an error line before any screen.
     with open_connection(BusSelection.from_args(args), paced=not args.virtual) as connection:
-        controller = PendantController(lambda: session_on(connection, paths), args.steps)
+        controller = PendantController(lambda: session_on(connection, paths),
+                                       lambda nodes: plans_from(args, nodes),
+                                       not args.simultaneous)
         PendantApp(controller).run()
     if controller.error is not None:
         print(f"error: {controller.error}", file=sys.stderr)
