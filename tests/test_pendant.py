@@ -17,7 +17,7 @@ from textual.widgets import RichLog
 
 from armreg_embedded.connection import BusSelection, open_connection
 from armreg_embedded.identify import JointPlan, paper_plan
-from armreg_embedded.pendant.app import PendantApp
+from armreg_embedded.pendant.app import PendantApp, RouteName
 from armreg_embedded.pendant.controller import PendantController
 from armreg_embedded.profile import Profile
 from armreg_embedded.route import RouteStore
@@ -86,8 +86,10 @@ class Cycle:
 def finished(controller: PendantController, reason: str) -> bool:
     """Whether a phase has returned to IDLE with a reason saying ``reason``, its job over."""
     session = controller.session
-    return session is not None and controller.view.job is None and any(
-        c.dest is SupervisorState.IDLE and reason in c.reason for c in session.supervisor.history)
+    view = controller.view  # and one published since: an older one may not show the job
+    return session is not None and view.job is None and any(
+        c.dest is SupervisorState.IDLE and reason in c.reason and view.time > c.time
+        for c in session.supervisor.history)
 
 
 def ready(controller: PendantController) -> bool:
@@ -114,11 +116,14 @@ def cycle(tmp_path_factory: pytest.TempPathFactory) -> Cycle:
             await press(pilot, "d")  # no models yet: refused, and the screen says why
             await pilot.pause(0.2)
             seen.refused_before_models = log_text(app)
-            for keys, outcome in ((["i"], "models stored"), (["d"], "step test of joint 3"),
-                                  (["t", "enter"], "taught"), (["p"], "playback of")):
-                await press(pilot, *keys)
+            for key, outcome in (("i", "models stored"), ("d", "step test of joint 3"),
+                                 ("t", "taught"), ("p", "playback of")):
+                await press(pilot, key)
+                if key == "t":  # the dialog asks the route's name: the one suggested
+                    await until(pilot, lambda: isinstance(app.screen, RouteName), "the dialog")
+                    await press(pilot, "enter")
                 await until(pilot, lambda outcome=outcome: finished(controller, outcome),
-                            f"{keys} to end")
+                            f"{key} to end")
             seen.log = log_text(app)
             session = controller.session
             assert session is not None

@@ -23,23 +23,25 @@ from pathlib import Path
 
 from armreg_embedded.connection import BusSelection, open_connection
 from armreg_embedded.identify import JointPlan, paper_plan
-from armreg_embedded.pendant.app import PendantApp
+from armreg_embedded.pendant.app import PendantApp, RouteName
 from armreg_embedded.pendant.controller import PendantController
 from armreg_embedded.session import DataPaths
 from armreg_embedded.subparsers.console import session_on
 from armreg_embedded.supervisor import SupervisorState
 
 CHROMIUM = "/usr/bin/chromium"
+#: The progress line a third or more into the route.
+MID_ROUTE = re.compile(r" route [3-9]\d%")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
                  "--no-first-run", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync"]
 
 
-async def _until(holds: Callable[[], bool], timeout: float = 120.0) -> None:
+async def _until(holds: Callable[[], bool], what: str, timeout: float = 120.0) -> None:
     end = time.monotonic() + timeout
     while not holds():
         if time.monotonic() > end:
-            raise RuntimeError("the pendant did not get there")
+            raise RuntimeError(f"the pendant did not get to {what}")
         await asyncio.sleep(0.05)
 
 
@@ -47,10 +49,13 @@ def _short_plan(nodes: tuple[int, ...]) -> tuple[JointPlan, ...]:
     return tuple(replace(plan, steps_deg=(10.0, 30.0)) for plan in paper_plan(nodes))
 
 
-def _phase_over(controller: PendantController, changes_before: int) -> bool:
+def _phase_over(controller: PendantController, outcome: str) -> bool:
+    """Whether a phase returned to IDLE saying ``outcome``, and a view since says so too."""
     session = controller.session
-    return (session is not None and len(session.supervisor.history) > changes_before
-            and controller.view.job is None and controller.view.state is SupervisorState.IDLE)
+    view = controller.view
+    return session is not None and view.job is None and any(
+        c.dest is SupervisorState.IDLE and outcome in c.reason and view.time > c.time
+        for c in session.supervisor.history)
 
 
 async def _terminal(data: Path, svg: Path) -> None:
@@ -59,17 +64,18 @@ async def _terminal(data: Path, svg: Path) -> None:
         controller = PendantController(lambda: session_on(connection, paths), _short_plan)
         app = PendantApp(controller)
         async with app.run_test(size=(100, 30)) as pilot:
-            await _until(lambda: controller.session is not None and controller.session.discovered)
-            session = controller.session
-            assert session is not None
-            for keys in (["i"], ["d"], ["t", "enter"]):
-                before = len(session.supervisor.history)
-                for key in keys:
-                    app.simulate_key(key)
-                    await pilot.pause(0.1)
-                await _until(partial(_phase_over, controller, before))
+            await _until(lambda: controller.session is not None and controller.session.discovered,
+                         "the drives")
+            for key, outcome in (("i", "models stored"), ("d", "step test of joint 3"),
+                                 ("t", "taught")):
+                app.simulate_key(key)
+                if key == "t":  # the route's name: the one suggested
+                    await _until(lambda: isinstance(app.screen, RouteName), "the dialog")
+                    app.simulate_key("enter")
+                await _until(partial(_phase_over, controller, outcome), f"the end of {key}")
             app.simulate_key("p")
-            await _until(lambda: " route 3" in controller.view.progress)
+            await _until(lambda: MID_ROUTE.search(controller.view.progress) is not None,
+                         "mid-route")
             await pilot.pause(0.3)
             app.save_screenshot(filename=svg.name, path=str(svg.parent))
             app.simulate_key("q")

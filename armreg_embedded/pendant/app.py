@@ -64,18 +64,20 @@ class JointPlot(Vertical):
 
     def compose(self) -> ComposeResult:
         """Lay out the plot and the error line."""
-        yield Static(classes="plot")
-        yield Sparkline([], classes="error")
+        self._plot = Static(classes="plot")
+        self._error = Sparkline([], classes="error")
+        yield self._plot
+        yield self._error
 
     def show(self, trace: Trace) -> None:
         """Draw a trace."""
-        plot = self.query_one(".plot", Static)
+        plot = self._plot
         width, height = plot.size.width, plot.size.height
         plot.update(braille_plot(trace.t, [(trace.reference, "grey50"),
                                            (trace.position, "bold green")],
                                  width, height, TRACE_SECONDS))
         error = [abs(p - r) for p, r in zip(trace.position, trace.reference, strict=True)]
-        self.query_one(Sparkline).data = error[-2 * max(width, 1):] or [0.0]
+        self._error.data = error[-2 * max(width, 1):] or [0.0]
         last = error[-1] if error else 0.0
         self.border_subtitle = f"|err| {last:.3f}°"
 
@@ -158,7 +160,7 @@ class PendantApp(App[None]):
     #state.phase { background: $primary-darken-1; }
     #state.fault { background: $error-darken-1; }
     #state.estop { background: $error; text-style: bold reverse; }
-    #status { width: 1fr; padding: 0 1; height: 3; }
+    #status { width: 1fr; padding: 0 1; height: 3; text-wrap: nowrap; text-overflow: ellipsis; }
     #drives { height: 4; }
     #joints { height: 7; }
     .joint { border: round $panel-lighten-2; width: 1fr; height: 7; }
@@ -247,13 +249,13 @@ class PendantApp(App[None]):
         state.set_class(view.state in PHASES, "phase")
         state.set_class(view.state is SupervisorState.FAULT, "fault")
         state.set_class(view.state is SupervisorState.ESTOP, "estop")
-        route = view.route or "none"
-        self._status_box.update(Text.from_markup(
-            f"[b]{view.reason}[/b]\n"
-            f"bus {view.bus or '…'} · load {view.load_pct:.1f} % · rejected {view.rejected}"
-            f" · errors {view.bus_errors}\n"
-            f"t {view.time:.1f} s · route {route} · override {view.override:.0%}"
-            f" · jog joint {view.jog_joint}"))
+        # One line each (the CSS cuts them with an ellipsis where the screen is narrow).
+        status = Text("\n").join([Text(view.reason, "bold"), Text(
+            f"load {view.load_pct:.1f} % · rejected {view.rejected} · errors "
+            f"{view.bus_errors} · bus {view.bus or '…'}"), Text(
+            f"t {view.time:.1f} s · route {view.route or 'none'} · override "
+            f"{view.override:.0%} · jog joint {view.jog_joint}")])
+        self._status_box.update(status)
         self._show_drives(view)
         for plot, trace in zip(self._joint_plots, view.traces, strict=False):
             plot.show(trace)
