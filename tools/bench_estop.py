@@ -23,6 +23,8 @@ from armreg_embedded.session import DataPaths
 from armreg_embedded.subparsers.console import session_on
 from armreg_embedded.supervisor import SupervisorState
 from dbc import protocol
+from dbc.protocol import PowerState
+from dbc.timing import period
 
 
 async def _trials(app: PendantApp, controller: PendantController, count: int) -> list[float]:
@@ -52,7 +54,9 @@ async def _trials(app: PendantApp, controller: PendantController, count: int) ->
             app.simulate_key("space")
             await until(lambda: bool(sent))
             latencies.append(sent[0] - key)
-            await until(lambda: controller.view.state is SupervisorState.ESTOP)
+            # Reset once every drive has finished its stop and latched the fault.
+            await until(lambda: controller.view.state is SupervisorState.ESTOP and all(
+                c.state is PowerState.FAULT for c in session.drives.clients.values()))
             app.simulate_key("r")
     return latencies
 
@@ -75,8 +79,9 @@ def main(argv: list[str] | None = None) -> int:
     ms = sorted(1e3 * x for x in latencies)
     figures = {"trials": len(ms), "median_ms": statistics.median(ms),
                "p95_ms": ms[int(0.95 * (len(ms) - 1))], "max_ms": ms[-1], "min_ms": ms[0],
-               "host_cycle_ms": 2.0}
-    print(f"E-stop, key to frame on the bus, {len(ms)} trials (real time, host cycle 2 ms): "
+               "host_cycle_ms": 1e3 * period("SETPOINT", 1)}
+    print(f"E-stop, key to frame on the bus, {len(ms)} trials (real time, host cycle "
+          f"{figures['host_cycle_ms']:g} ms): "
           f"median {figures['median_ms']:.2f} ms, p95 {figures['p95_ms']:.2f} ms, "
           f"max {figures['max_ms']:.2f} ms, min {figures['min_ms']:.2f} ms")
     if args.json is not None:

@@ -215,7 +215,8 @@ class PendantApp(App[None]):
             yield Static("IDLE", id="state")
             yield Static(id="status")
         table: DataTable[str] = DataTable(id="drives", show_cursor=False, zebra_stripes=True)
-        table.add_columns(*DRIVE_COLUMNS)
+        for column in DRIVE_COLUMNS:
+            table.add_column(column, key=column)
         yield table
         with Horizontal(id="joints"):
             for node in (1, 2, 3):
@@ -270,13 +271,19 @@ class PendantApp(App[None]):
 
     def _show_drives(self, view: PendantView) -> None:
         table = self._drive_table
-        table.clear()
         for row in view.drives:
             age = None if row.heartbeat_age_s is None else 1e3 * row.heartbeat_age_s
-            table.add_row(str(row.node_id), row.power, row.mode, row.fault or "–",
-                          _figure(age, 0), _figure(row.position_deg, 2),
-                          _figure(row.setpoint_deg, 2), _figure(row.error_deg, 3),
-                          _figure(row.voltage, 2))
+            cells = (str(row.node_id), row.power, row.mode, row.fault or "–", _figure(age, 0),
+                     _figure(row.position_deg, 2), _figure(row.setpoint_deg, 2),
+                     _figure(row.error_deg, 3), _figure(row.voltage, 2))
+            key = str(row.node_id)
+            if key not in table.rows:
+                table.add_row(*cells, key=key)
+                continue
+            # Cell by cell, and only the changed ones: a cleared table is laid out anew.
+            for column, cell in zip(DRIVE_COLUMNS, cells, strict=True):
+                if table.get_cell(key, column) != cell:
+                    table.update_cell(key, column, cell)
 
     def say(self, refused: str | None) -> None:
         """Tell the operator why a key did nothing (nothing when it was done)."""
