@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import signal
@@ -97,9 +98,15 @@ def log(session_log: SessionRun) -> Iterator[SessionLogFile]:
         yield opened
 
 
-def _messages(path: Path, topics: list[str] | None = None) -> list[tuple[Any, Any, Message]]:
+@functools.cache
+def _all_messages(path: Path) -> tuple[tuple[Any, Any, Message], ...]:
     with open(path, "rb") as stream:
-        return list(make_reader(stream).iter_messages(topics=topics, log_time_order=False))
+        return tuple(make_reader(stream).iter_messages(log_time_order=False))
+
+
+def _messages(path: Path, topics: list[str] | None = None) -> list[tuple[Any, Any, Message]]:
+    """Return a log's messages (the file read once), those on ``topics`` if given."""
+    return [m for m in _all_messages(path) if topics is None or m[1].topic in topics]
 
 
 # -- the log as written ------------------------------------------------------------------------
