@@ -10,6 +10,7 @@ phases are runners over a session (``armreg_embedded.phases``), the guards' ques
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import gc
 import json
@@ -190,6 +191,22 @@ class Session:
         profile.save(self.paths.profile)
         self.profile = profile
         self.log.profile(profile.to_json())
+
+    def use_profile(self, path: Path, keep: bool = False) -> None:
+        """Make another profile file the session's, between phases.
+
+        The profile stored there becomes the one in force (an empty one if there is none
+        yet), or with ``keep`` the profile in force is saved there and goes on. Either way
+        the drives' gains no longer count as verified: they may be another profile's.
+        """
+        profile = self.profile if keep else Profile.load_or_empty(path)
+        if keep:
+            profile.save(path)
+        self.paths = dataclasses.replace(self.paths, profile=path)
+        self.profile = profile
+        self.verified_gains.clear()
+        self.log.profile(profile.to_json())
+        self.note("info", f"profile {path}{' (saved from the one in force)' if keep else ''}")
 
     def position(self, node: NodeId) -> float:
         """Return where a joint is, by its last feedback, deg."""

@@ -17,7 +17,7 @@ from textual.widgets import RichLog
 
 from armreg_embedded.connection import BusSelection, open_connection
 from armreg_embedded.identify import JointPlan, paper_plan
-from armreg_embedded.pendant.app import PendantApp, RouteName
+from armreg_embedded.pendant.app import PendantApp, ProfilePicker, RouteName
 from armreg_embedded.pendant.controller import PendantController
 from armreg_embedded.profile import Profile
 from armreg_embedded.route import RouteStore
@@ -116,6 +116,11 @@ def cycle(tmp_path_factory: pytest.TempPathFactory) -> Cycle:
             await press(pilot, "d")  # no models yet: refused, and the screen says why
             await pilot.pause(0.2)
             seen.refused_before_models = log_text(app)
+            # A profile of its own for this cell, named on the screen: what follows goes there.
+            await press(pilot, "o")
+            await until(pilot, lambda: isinstance(app.screen, ProfilePicker), "the profiles")
+            await press(pilot, "tab", *"cell-a", "enter")
+            await until(pilot, lambda: controller.view.profile == "cell-a", "the new profile")
             for key, outcome in (("i", "models stored"), ("d", "step test of joint 3"),
                                  ("t", "taught"), ("p", "playback of")):
                 await press(pilot, key)
@@ -179,7 +184,8 @@ def test_the_whole_cycle_runs_from_the_keys(cycle: Cycle) -> None:
               SupervisorState.PLAYBACK]
     seen = [s for s in cycle.states if s is not SupervisorState.IDLE]
     assert list(dict.fromkeys(seen)) == phases, cycle.states
-    profile = Profile.load(DataPaths.under(cycle.root).profile)
+    assert not DataPaths.under(cycle.root).profile.exists()  # the default profile untouched
+    profile = Profile.load(cycle.root / "profiles" / "cell-a.json")
     assert all(profile.model(n) is not None and profile.gains(n) is not None for n in (1, 2, 3))
     assert RouteStore(DataPaths.under(cycle.root).routes).names() == ["route-1"]
     for text in ("IDLE -> IDENTIFY", "identification done", "joint 3 step",

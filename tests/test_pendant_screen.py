@@ -116,7 +116,7 @@ def test_the_help_lists_every_key() -> None:
             await pilot.pause(0.2)
             text = str(app.screen.query_one("Static").render())
             for key in ("space", "identify", "design", "lead-through", "jogging", "pause",
-                        "speed override", "reset", "quit"):
+                        "speed override", "reset", "quit", "profile"):
                 assert key in text, key
             app.simulate_key("space")  # the E-stop works on every screen
             await pilot.pause(0.1)

@@ -42,7 +42,7 @@ HELP = """\
 [b]t[/b]  teach by lead-through: start (name the route), and again to end
 [b]j[/b]  teach by jogging: start, [b]1 2 3[/b] pick the joint, [b]← →[/b] jog it while held,
    [b]j[/b] again to end
-[b]s[/b]  select the route to play back
+[b]s[/b]  select the route to play back      [b]o[/b]  pick a profile, or name a new one
 [b]p[/b]  play the selected route back; while it plays, pause and resume
 [b]x[/b]  stop the playback under control      [b]+ -[/b]  speed override
 [b]r[/b]  reset a fault or an E-stop             [b]a[/b]  acknowledge the flagged fault
@@ -127,6 +127,39 @@ class RoutePicker(ModalScreen[str | None]):
         self.dismiss(self._routes[event.option_index])
 
 
+class ProfilePicker(ModalScreen[tuple[str, bool] | None]):
+    """Pick a stored profile, or name a new one: the profile in force saved under it."""
+
+    BINDINGS: ClassVar[list[BindingType]] = [Binding("escape", "dismiss(None)", "cancel")]
+
+    def __init__(self, profiles: tuple[str, ...], current: str) -> None:
+        super().__init__()
+        self._profiles = profiles
+        self._current = current
+
+    def compose(self) -> ComposeResult:
+        """List the stored profiles and a field for a new name."""
+        with Vertical(classes="dialog"):
+            yield Label(f"Profile in force: {self._current}. Enter picks a stored one; or "
+                        "type a new name and Enter to save the one in force under it.")
+            yield OptionList(*self._profiles)
+            yield Input(placeholder="new profile name", id="profile-name")
+
+    def on_mount(self) -> None:
+        """Offer the profile in force first."""
+        options = self.query_one(OptionList)
+        options.highlighted = self._profiles.index(self._current)
+        options.focus()
+
+    def on_option_list_option_selected(self, event: OptionList.OptionSelected) -> None:
+        """Switch to the profile picked."""
+        self.dismiss((self._profiles[event.option_index], False))
+
+    def on_input_submitted(self, event: Input.Submitted) -> None:
+        """Save the profile in force under the name given."""
+        self.dismiss((event.value.strip(), True))
+
+
 class HelpScreen(ModalScreen[None]):
     """What every key does."""
 
@@ -172,7 +205,7 @@ class PendantApp(App[None]):
     #log { height: 1fr; min-height: 2; border-top: solid $panel-lighten-2; }
     .dialog { width: 84; max-width: 100%; height: auto; padding: 1 2;
               border: thick $accent; background: $surface; }
-    RouteName, RoutePicker, HelpScreen { align: center middle; }
+    RouteName, RoutePicker, ProfilePicker, HelpScreen { align: center middle; }
     OptionList { height: auto; max-height: 12; }
     """
 
@@ -190,6 +223,7 @@ class PendantApp(App[None]):
         Binding("left", "jog(-1)", show=False),
         Binding("right", "jog(1)", show=False),
         Binding("s", "pick_route", "route"),
+        Binding("o", "pick_profile", "profile", show=False),
         Binding("p", "play", "play/pause"),
         Binding("x", "stop", "stop"),
         Binding("plus", "override(1)", "speed", key_display="+-"),
@@ -254,8 +288,8 @@ class PendantApp(App[None]):
         status = Text("\n").join([Text(view.reason, "bold"), Text(
             f"load {view.load_pct:.1f} % · rejected {view.rejected} · errors "
             f"{view.bus_errors} · bus {view.bus or '…'}"), Text(
-            f"t {view.time:.1f} s · route {view.route or 'none'} · override "
-            f"{view.override:.0%} · jog joint {view.jog_joint}")])
+            f"t {view.time:.1f} s · profile {view.profile} · route {view.route or 'none'}"
+            f" · override {view.override:.0%} · jog joint {view.jog_joint}")])
         self._status_box.update(status)
         self._show_drives(view)
         for plot, trace in zip(self._joint_plots, view.traces, strict=False):
@@ -339,6 +373,20 @@ class PendantApp(App[None]):
                 self.say(self.controller.select_route(name))
 
         self.push_screen(RoutePicker(routes), take)
+
+    def action_pick_profile(self) -> None:
+        """Pick the profile to work with, or name a new one."""
+        refused = self.controller.refusal(Job.PROFILE)
+        if refused is not None:
+            self.say(refused)
+            return
+
+        def take(choice: tuple[str, bool] | None) -> None:
+            if choice is not None:
+                self.say(self.controller.use_profile(*choice))
+
+        view = self.controller.view
+        self.push_screen(ProfilePicker(view.profiles, view.profile), take)
 
     def action_play(self) -> None:
         """Play the selected route, or pause and resume the playback running."""

@@ -21,6 +21,7 @@ import traceback
 from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 import can
 
@@ -57,6 +58,10 @@ JOG_HOLD = 0.5
 OVERRIDE_STEP = 0.1
 OVERRIDE_RANGE = (0.1, 1.0)
 
+#: The name of the data folder's own profile (``DATA/profile.json``); named ones are
+#: ``DATA/profiles/NAME.json``.
+DEFAULT_PROFILE = "default"
+
 #: The fault codes in words.
 FAULT_WORDS = {
     protocol.FaultCode.NONE: "",
@@ -77,11 +82,12 @@ class Job(enum.Enum):
     PLAYBACK = "playback"
     RESET = "reset"
     LOAD_GAINS = "load gains"
+    PROFILE = "profile"
 
     @property
     def trigger(self) -> str | None:
         """The supervisor trigger the job fires first (None: the job runs in IDLE)."""
-        return {Job.JOG: "teach", Job.LOAD_GAINS: None}.get(self, self.value)
+        return {Job.JOG: "teach", Job.LOAD_GAINS: None, Job.PROFILE: None}.get(self, self.value)
 
 
 @dataclass(frozen=True)
@@ -156,6 +162,10 @@ class PendantView:
         The selected route.
     routes : tuple of str
         The stored routes.
+    profile : str
+        The name of the profile in force (``default``: the data folder's profile.json).
+    profiles : tuple of str
+        The stored profiles.
     jog_joint : int
         The joint the jog keys move.
     fault : str or None
@@ -178,6 +188,8 @@ class PendantView:
     override: float = 1.0
     route: str | None = None
     routes: tuple[str, ...] = ()
+    profile: str = DEFAULT_PROFILE
+    profiles: tuple[str, ...] = ()
     jog_joint: NodeId = 1
     fault: str | None = None
     log: tuple[tuple[int, str], ...] = ()
@@ -244,6 +256,7 @@ class PendantController:
         self._bus_errors = 0
         self._traces: dict[NodeId, collections.deque[tuple[float, float, float]]] = {}
         self._last_view = 0.0
+        self._data = Path()
 
     # -- lifecycle (screen thread) -------------------------------------------------------------
 
@@ -287,7 +300,7 @@ class PendantController:
         if self._job is not None or self._jobs:
             return f"{(self._job or job).value} is running: wait for it, or stop it"
         state = session.supervisor.state
-        if job is Job.LOAD_GAINS:
+        if job in (Job.LOAD_GAINS, Job.PROFILE):
             return None if state is SupervisorState.IDLE else f"not allowed from {state.name}"
         if job is Job.RESET:  # the reset itself clears the drives' faults the guard asks about
             return (None if state in (SupervisorState.FAULT, SupervisorState.ESTOP)
@@ -320,6 +333,30 @@ class PendantController:
             self._jobs.append(run)
         self._job = job
         return None
+
+    def use_profile(self, name: str, keep: bool = False) -> str | None:
+        """Switch to a stored profile, or (``keep``) save the one in force under a new name.
+
+        Returns why not (a bad name, a phase running), or None.
+        """
+        try:
+            path = self._profile_path(check_name(name))
+        except RouteError as exc:
+            return str(exc).replace("route name", "profile name")
+        refused = self.refusal(Job.PROFILE)
+        if refused is not None:
+            return refused
+        self._jobs.append(lambda s: s.use_profile(path, keep))
+        self._job = Job.PROFILE
+        return None
+
+    def _profile_path(self, name: str) -> Path:
+        if name == DEFAULT_PROFILE:
+            return self._data / "profile.json"
+        return self._data / "profiles" / f"{name}.json"
+
+    def _profile_names(self) -> tuple[str, ...]:
+        return (DEFAULT_PROFILE, *sorted(p.stem for p in (self._data / "profiles").glob("*.json")))
 
     def finish_teach(self) -> str | None:
         """End a running teach (the route is stored); return why not, or None."""
@@ -425,6 +462,7 @@ class PendantController:
 
     def _attach(self, session: Session) -> None:
         session.say = self._say
+        self._data = session.paths.profile.parent  # the data folder: named profiles below it
         self.session = session
         cycle = session.drives.cycle
         cycle.subscribe_frames(self._count_frame)
@@ -606,8 +644,13 @@ class PendantController:
             drives=tuple(self._rows(session, now)), traces=tuple(self._snapshots()),
             job=self._job, progress=self._progress(), override=self._override,
             route=session.route.name if session.route else None,
-            routes=tuple(session.routes.names()), jog_joint=self._jog_joint,
+            routes=tuple(session.routes.names()), profile=self._profile_name(session),
+            profiles=self._profile_names(), jog_joint=self._jog_joint,
             fault=self._fault, log=tuple(self._log))
+
+    def _profile_name(self, session: Session) -> str:
+        path = session.paths.profile
+        return DEFAULT_PROFILE if path == self._profile_path(DEFAULT_PROFILE) else path.stem
 
     def _load(self, now: Seconds) -> float:
         frames = self._frames
