@@ -80,6 +80,7 @@ class Cycle:
     progress_seen: list[str] = field(default_factory=list)
     log: str = ""
     closed_by_q: bool = False
+    jog_joint: int = 0
     estop: dict[str, Any] = field(default_factory=dict)
 
 
@@ -133,17 +134,36 @@ def cycle(tmp_path_factory: pytest.TempPathFactory) -> Cycle:
             session = controller.session
             assert session is not None
             seen.states = [c.dest for c in session.supervisor.history]
+            await jog_a_route(pilot)
             await estop_mid_playback(pilot, session)
             await press(pilot, "q")
 
+
+    async def jog_a_route(pilot: Pilot[None]) -> None:
+        """j, the dialog, joint 2, → held (its auto-repeat), j again: a route by jogging."""
+        await press(pilot, "j")
+        await until(pilot, lambda: isinstance(app.screen, RouteName), "the jog dialog")
+        await press(pilot, "enter", "2")
+        for _ in range(6):
+            await press(pilot, "right")
+        await press(pilot, "j")
+        await until(pilot, lambda: finished(controller, "'route-2' taught"), "the jog")
+        seen.jog_joint = controller.view.jog_joint
 
     async def estop_mid_playback(pilot: Pilot[None], session: Session) -> None:
         frames: list[float] = []
         session.drives.cycle.subscribe_frames(
             lambda msg, tx: frames.append(session.clock.now())
             if tx and msg.arbitration_id == ESTOP_ID else None)
-        await press(pilot, "p")
+        await press(pilot, "s", "enter")  # back to route-1, the first stored
+        await until(pilot, lambda: controller.view.route == "route-1", "the pick")
+        await press(pilot, "minus", "p")  # 90 %, then play
         await until(pilot, lambda: " route " in controller.view.progress, "the route")
+        await press(pilot, "p")  # pause: it slows down along the path
+        await until(pilot, lambda: ", paused" in controller.view.progress, "the pause")
+        seen.estop["progress paused"] = controller.view.progress
+        await press(pilot, "p")  # and resume
+        await until(pilot, lambda: ", paused" not in controller.view.progress, "the resume")
         key_seen: list[float] = []
         original = controller.estop  # the key is timed on the session's clock
 
@@ -187,7 +207,7 @@ def test_the_whole_cycle_runs_from_the_keys(cycle: Cycle) -> None:
     assert not DataPaths.under(cycle.root).profile.exists()  # the default profile untouched
     profile = Profile.load(cycle.root / "profiles" / "cell-a.json")
     assert all(profile.model(n) is not None and profile.gains(n) is not None for n in (1, 2, 3))
-    assert RouteStore(DataPaths.under(cycle.root).routes).names() == ["route-1"]
+    assert RouteStore(DataPaths.under(cycle.root).routes).names()[0] == "route-1"
     for text in ("IDLE -> IDENTIFY", "identification done", "joint 3 step",
                  "route 'route-1' taught", "playback 'route-1': RMS", "PLAYBACK -> IDLE"):
         assert text in cycle.log, text
@@ -195,6 +215,20 @@ def test_the_whole_cycle_runs_from_the_keys(cycle: Cycle) -> None:
     for text in ("joint 1 step 1/2", "design: step test", "teach 'route-1' lead-through",
                  "playback 'route-1' route"):
         assert text in progress, text
+
+
+def test_jogging_from_the_keys_teaches_a_route_that_moves_the_joint_picked(
+        cycle: Cycle) -> None:
+    assert cycle.jog_joint == 2
+    route = RouteStore(DataPaths.under(cycle.root).routes).load("route-2")
+    travel = route.q.max(axis=0) - route.q.min(axis=0)
+    # Six presses of → and the hold after the last: about a second at the teach speed.
+    assert travel[1] > 2.0 and travel[0] < 0.05 and travel[2] < 0.05, travel
+
+
+def test_the_override_and_pause_apply_to_the_playback(cycle: Cycle) -> None:
+    assert "override 90%" in cycle.estop["progress paused"]
+    assert ", paused" in cycle.estop["progress paused"]
 
 
 def test_q_stops_and_disables_the_drives_before_it_quits(cycle: Cycle) -> None:
