@@ -257,6 +257,8 @@ class PendantController:
         self._traces: dict[NodeId, collections.deque[tuple[float, float, float]]] = {}
         self._last_view = 0.0
         self._data = Path()
+        self._routes: tuple[str, ...] = ()
+        self._profiles: tuple[str, ...] = ()
 
     # -- lifecycle (screen thread) -------------------------------------------------------------
 
@@ -468,8 +470,17 @@ class PendantController:
         cycle.subscribe_frames(self._count_frame)
         cycle.subscribe_feedback(self._trace)
         cycle.subscribe_cycles(self._on_cycle)
+        self._look_at_the_store(session)
         self._traces = {n: collections.deque(maxlen=int(TRACE_SECONDS / TRACE_STEP))
                         for n in session.drives.nodes}
+
+    def _look_at_the_store(self, session: Session) -> None:
+        """Read which routes and profiles are stored (a job may have stored one).
+
+        Read once per job, not per view: the worker's thread runs the host cycle.
+        """
+        self._routes = tuple(session.routes.names())
+        self._profiles = self._profile_names()
 
     def _serve(self, session: Session) -> None:
         while not self._quit.is_set():
@@ -483,6 +494,7 @@ class PendantController:
             except ArmregError as exc:
                 session.note("error", f"{self._job.value if self._job else 'job'} stopped: {exc}")
             finally:
+                self._look_at_the_store(session)
                 self._job = None
                 self._jog = None
                 self._playback = None
@@ -644,8 +656,8 @@ class PendantController:
             drives=tuple(self._rows(session, now)), traces=tuple(self._snapshots()),
             job=self._job, progress=self._progress(), override=self._override,
             route=session.route.name if session.route else None,
-            routes=tuple(session.routes.names()), profile=self._profile_name(session),
-            profiles=self._profile_names(), jog_joint=self._jog_joint,
+            routes=self._routes, profile=self._profile_name(session),
+            profiles=self._profiles, jog_joint=self._jog_joint,
             fault=self._fault, log=tuple(self._log))
 
     def _profile_name(self, session: Session) -> str:
