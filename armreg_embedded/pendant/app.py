@@ -317,7 +317,7 @@ class PendantApp(App[None]):
             # Cell by cell, and only the changed ones: a cleared table is laid out anew.
             for column, cell in zip(DRIVE_COLUMNS, cells, strict=True):
                 if table.get_cell(key, column) != cell:
-                    table.update_cell(key, column, cell)
+                    table.update_cell(key, column, cell, update_width=True)
 
     def say(self, refused: str | None) -> None:
         """Tell the operator why a key did nothing (nothing when it was done)."""
