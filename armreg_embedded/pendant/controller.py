@@ -243,6 +243,7 @@ class PendantController:
         self._log: collections.deque[tuple[int, str]] = collections.deque(maxlen=LOG_LINES)
         self._log_seq = 0
         self._override = 1.0
+        self._prepared = 1.0  # the override the running playback was prepared for
         self._jog_joint: NodeId = 1
         self._fault: str | None = None
         self._seen_changes = 0
@@ -392,11 +393,9 @@ class PendantController:
         """
         low, high = OVERRIDE_RANGE
         wanted = round(min(max(self._override + steps * OVERRIDE_STEP, low), high), 2)
-        playback = self._playback
-        if playback is not None:
-            prepared = self._override / playback.speed
-            wanted = min(wanted, prepared)
-            fraction = wanted / prepared
+        if self._playback is not None:
+            wanted = min(wanted, self._prepared)
+            fraction = wanted / self._prepared
             self._playback_actions.append(lambda run: run.set_speed(fraction))
         if wanted == self._override:
             return f"the override is at its limit ({self._override:.0%})"
@@ -587,6 +586,7 @@ class PendantController:
 
         runner = PlaybackRunner(session)
         assert session.route is not None  # refused before
+        self._prepared = self._override  # the fastest this playback may go
         name = session.route.name
 
         def operator(now: Seconds, run: Playback) -> None:
