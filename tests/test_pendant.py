@@ -22,7 +22,7 @@ from armreg_embedded.pendant.controller import PendantController
 from armreg_embedded.profile import Profile
 from armreg_embedded.route import RouteStore
 from armreg_embedded.session import DataPaths, Session
-from armreg_embedded.subparsers.console import session_on
+from armreg_embedded.subparsers.console import pendant_on
 from armreg_embedded.supervisor import SupervisorState
 from dbc import protocol
 from dbc.protocol import FaultCode, PowerState
@@ -40,9 +40,8 @@ def plans(nodes: tuple[int, ...]) -> tuple[JointPlan, ...]:
 def pendant(root: Path) -> tuple[PendantApp, PendantController, Callable[[], None]]:
     """A pendant on the default arm in virtual time (as fast as it goes)."""
     connection = open_connection(BusSelection(), paced=False)
-    paths = DataPaths.under(root)
-    controller = PendantController(lambda: session_on(connection, paths), plans)
-    return PendantApp(controller), controller, connection.close
+    app = pendant_on(connection, DataPaths.under(root), plans)
+    return app, app.controller, connection.close
 
 
 async def until(pilot: Pilot[None], holds: Callable[[], bool], what: str,

@@ -21,6 +21,7 @@ from aiohttp import ClientWebSocketResponse, WSServerHandshakeError
 from aiohttp.test_utils import TestClient, TestServer
 
 from armreg_embedded.pendant.web import FORBIDDEN, TAKEN, PendantServer, public_url
+from tests.conftest import load_tool
 
 if TYPE_CHECKING:
     from playwright.sync_api import Page
@@ -28,10 +29,10 @@ if TYPE_CHECKING:
 ROOT = Path(__file__).resolve().parents[1]
 TOKEN = "the-right-token"
 COOKIE = "armreg-pendant-8000"  # PendantServer's default port
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
-                 "--no-first-run", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync"]
+#: Debian's Chromium and the flags it needs here, as the docs' screenshot tool launches it.
+SCREENSHOTS = load_tool(ROOT / "tools" / "pendant_screenshots.py")
+CHROMIUM = Path(SCREENSHOTS.CHROMIUM)
+CHROMIUM_ARGS = SCREENSHOTS.CHROMIUM_ARGS
 #: A stand-in pendant for the gate's tests: they check who gets in, not the app (``true``
 #: quits at once; its session lasts as long as the websocket).
 NO_APP = "true"

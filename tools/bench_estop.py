@@ -20,7 +20,7 @@ from armreg_embedded.connection import BusSelection, open_connection
 from armreg_embedded.pendant.app import PendantApp
 from armreg_embedded.pendant.controller import PendantController
 from armreg_embedded.session import DataPaths
-from armreg_embedded.subparsers.console import session_on
+from armreg_embedded.subparsers.console import pendant_on
 from armreg_embedded.supervisor import SupervisorState
 from dbc import protocol
 from dbc.protocol import PowerState
@@ -70,8 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as root, \
             open_connection(BusSelection(), paced=True) as connection:
         paths = DataPaths.under(Path(root))
-        controller = PendantController(lambda: session_on(connection, paths))
-        app = PendantApp(controller)
+        app = pendant_on(connection, paths)
+        controller = app.controller
         try:
             latencies = asyncio.run(_trials(app, controller, args.trials))
         finally:

@@ -23,12 +23,14 @@ from pathlib import Path
 
 from armreg_embedded.connection import BusSelection, open_connection
 from armreg_embedded.identify import JointPlan, paper_plan
-from armreg_embedded.pendant.app import PendantApp, RouteName
+from armreg_embedded.pendant.app import RouteName
 from armreg_embedded.pendant.controller import PendantController
 from armreg_embedded.session import DataPaths
-from armreg_embedded.subparsers.console import session_on
+from armreg_embedded.subparsers.console import pendant_on
 from armreg_embedded.supervisor import SupervisorState
 
+#: Debian's Chromium, and the flags for this closed network (no background connections);
+#: tests/test_pendant_web.py launches it the same way.
 CHROMIUM = "/usr/bin/chromium"
 #: The progress line a third or more into the route.
 MID_ROUTE = re.compile(r" route [3-9]\d%")
@@ -61,8 +63,8 @@ def _phase_over(controller: PendantController, outcome: str) -> bool:
 async def _terminal(data: Path, svg: Path) -> None:
     with open_connection(BusSelection(), paced=False) as connection:
         paths = DataPaths.under(data)
-        controller = PendantController(lambda: session_on(connection, paths), _short_plan)
-        app = PendantApp(controller)
+        app = pendant_on(connection, paths, _short_plan)
+        controller = app.controller
         async with app.run_test(size=(100, 30)) as pilot:
             await _until(lambda: controller.session is not None and controller.session.discovered,
                          "the drives")

@@ -198,9 +198,9 @@ class PendantView:
 class _PendantJog:
     """The jog source of a teach by jogging, fed by the jog keys from the screen's thread."""
 
-    def __init__(self) -> None:
+    def __init__(self, over: Callable[[], bool]) -> None:
         self.held: dict[NodeId, tuple[int, float]] = {}  # node: (direction, wall-time end)
-        self.finished = False
+        self._over = over
 
     def __call__(self, now: Seconds, jogger: Jogger) -> bool:
         wall = time.monotonic()
@@ -210,7 +210,7 @@ class _PendantJog:
             else:
                 jogger.release(node)
                 del self.held[node]
-        return self.finished
+        return self._over()
 
 
 class PendantController:
@@ -228,10 +228,10 @@ class PendantController:
     """
 
     def __init__(self, open_session: Callable[[], AbstractContextManager[Session]],
-                 plans: Callable[[tuple[NodeId, ...]], tuple[JointPlan, ...]] = paper_plan,
+                 plans: Callable[[tuple[NodeId, ...]], tuple[JointPlan, ...]] | None = None,
                  sequential: bool = True) -> None:
         self._open_session = open_session
-        self._plans = plans
+        self._plans = plans or paper_plan
         self._sequential = sequential
         self.view = PendantView()
         self.session: Session | None = None
@@ -277,8 +277,6 @@ class PendantController:
         if self._playback is not None:
             self._playback_actions.append(Playback.stop)
         self._teach_stop = True
-        if self._jog is not None:
-            self._jog.finished = True
         if self._thread.is_alive():
             self._thread.join(timeout)
 
@@ -324,12 +322,9 @@ class PendantController:
         run = {Job.IDENTIFY: self._identify, Job.DESIGN: self._design,
                Job.PLAYBACK: self._play, Job.RESET: self._reset,
                Job.LOAD_GAINS: self._load_gains}.get(job)
-        if job is Job.TEACH:
+        if job in (Job.TEACH, Job.JOG):
             self._teach_stop = False
-            self._jobs.append(lambda s: self._teach(s, route_name or "", None))
-        elif job is Job.JOG:
-            self._jog = _PendantJog()
-            jog = self._jog
+            jog = self._jog = _PendantJog(lambda: self._teach_stop) if job is Job.JOG else None
             self._jobs.append(lambda s: self._teach(s, route_name or "", jog))
         else:
             assert run is not None
@@ -366,8 +361,6 @@ class PendantController:
         if self._job not in (Job.TEACH, Job.JOG):
             return "no teach is running: t starts one"
         self._teach_stop = True
-        if self._jog is not None:
-            self._jog.finished = True
         return None
 
     def pause_or_resume(self) -> str | None:

@@ -14,7 +14,11 @@ from armreg_embedded.subparsers.common import add_bus_arguments
 from armreg_embedded.subparsers.identify import add_plan_arguments, plans_from
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from armreg_embedded.connection import Connection
+    from armreg_embedded.identify import JointPlan
+    from armreg_embedded.pendant.app import PendantApp
     from armreg_embedded.session import DataPaths, Session
 
 #: Where the web pendant listens unless told otherwise: this machine only.
@@ -73,24 +77,36 @@ def session_on(connection: Connection, paths: DataPaths) -> Iterator[Session]:
         session.close()
 
 
+def pendant_on(connection: Connection, paths: DataPaths,
+               plans: Callable[[tuple[int, ...]], tuple[JointPlan, ...]] | None = None,
+               sequential: bool = True) -> PendantApp:
+    """Return the pendant's screen over a session on an open connection (its controller's).
+
+    The session is made, run and closed on the controller's thread; ``plans`` gives the
+    identification plan for the drives found (the paper's when None).
+    """
+    from armreg_embedded.pendant.app import PendantApp
+    from armreg_embedded.pendant.controller import PendantController
+
+    return PendantApp(PendantController(lambda: session_on(connection, paths), plans,
+                                        sequential))
+
+
 def _do_console(args: argparse.Namespace) -> int:
     if args.web:
         from armreg_embedded.pendant.web import serve
 
         serve(pendant_command(args), args.host, args.port)
         return 0
-    from armreg_embedded.pendant.app import PendantApp
-    from armreg_embedded.pendant.controller import PendantController
     from armreg_embedded.session import DataPaths
 
     paths = DataPaths.under(args.data, args.log_dir)
     # The bus is opened here, so that a wrong one is an error line before any screen.
     with open_connection(BusSelection.from_args(args), paced=not args.virtual) as connection:
-        controller = PendantController(lambda: session_on(connection, paths),
-                                       lambda nodes: plans_from(args, nodes),
-                                       not args.simultaneous)
-        PendantApp(controller).run()
-    if controller.error is not None:
-        print(f"error: {controller.error}", file=sys.stderr)
+        app = pendant_on(connection, paths, lambda nodes: plans_from(args, nodes),
+                         not args.simultaneous)
+        app.run()
+    if app.controller.error is not None:
+        print(f"error: {app.controller.error}", file=sys.stderr)
         return 1
     return 0
