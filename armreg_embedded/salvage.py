@@ -18,11 +18,10 @@ from typing import IO, Any
 import zstandard
 from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.reader import make_reader
 from mcap.records import Attachment, Channel, DataEnd, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
-from dbc.errors import ArmregError
+from armreg_embedded.logs.read import LogError, SessionLogFile
 from dbc.mcap_log import ACTIVE_SUFFIX, FLUSH_INTERVAL, McapFileWriter
 
 _MAGIC = b"\x89MCAP0\r\n"
@@ -32,10 +31,6 @@ _RECORD_HEAD = struct.Struct("<BQ")
 #: A leftover younger than this, s, may still be written by a live session (its writer flushes
 #: every FLUSH_INTERVAL while it logs), so salvage_leftovers leaves it alone.
 LEFTOVER_MIN_AGE = 10.0 * FLUSH_INTERVAL
-
-
-class LogError(ArmregError, RuntimeError):
-    """A log that cannot be read, salvaged or analysed; the message says why, in one line."""
 
 
 # -- salvage -----------------------------------------------------------------------------------
@@ -158,13 +153,10 @@ def _copy_records(source: IO[bytes], name: str, target: IO[bytes]) -> _Counts:
 
 def _check_reads_back(path: Path, counts: _Counts) -> None:
     """Read a salvaged log back in full (CRCs checked) and compare it with what was written."""
-    with open(path, "rb") as stream:
-        reader = make_reader(stream, validate_crcs=True)
-        summary = reader.get_summary()
-        messages = sum(1 for _ in reader.iter_messages(log_time_order=False))
-        found = _Counts(len(summary.schemas), len(summary.channels), messages,
-                        sum(1 for _ in reader.iter_metadata()),
-                        sum(1 for _ in reader.iter_attachments())) if summary else _Counts()
+    with SessionLogFile(path) as log:
+        found = _Counts(len(log.summary.schemas), len(log.summary.channels),
+                        sum(1 for _ in log.messages(None, in_time_order=False)),
+                        len(log.metadata), len(log.attachments))
     if found != counts:
         raise LogError(f"{path.name} does not read back as written ({found} != {counts})")
 

@@ -164,7 +164,7 @@ class McapFileWriter:
         if compression == "zstd":
             self._compress = zstandard.ZstdCompressor(level=zstd_level).compress
         elif compression == "lz4":
-            import lz4.frame  # type: ignore[import-untyped]  # optional, for comparisons
+            import lz4.frame  # only when asked for: benchmarks compare it
             self._compress = lz4.frame.compress
         elif compression == "none":
             self._compress = bytes

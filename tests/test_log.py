@@ -31,14 +31,14 @@ from armreg_embedded.identify import paper_plan
 from armreg_embedded.logs.compare import compare_text
 from armreg_embedded.logs.export import export_candump, export_csv
 from armreg_embedded.logs.info import info_text
-from armreg_embedded.logs.read import SessionLogFile, phases
+from armreg_embedded.logs.read import LogError, SessionLogFile, phases
 from armreg_embedded.logs.report import write_report
 from armreg_embedded.phases.design import DesignRunner
 from armreg_embedded.phases.identify import IdentifyRunner
 from armreg_embedded.phases.playback import PlaybackResult, PlaybackRunner
 from armreg_embedded.phases.teach import TeachRunner
 from armreg_embedded.route import RouteStore
-from armreg_embedded.salvage import LogError, salvage, salvage_leftovers
+from armreg_embedded.salvage import salvage, salvage_leftovers
 from armreg_embedded.session import DataPaths, Session
 from armreg_embedded.simulator import open_embedded
 from dbc import protocol

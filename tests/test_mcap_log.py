@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
+from armreg_embedded.logs.read import LogError, SessionLogFile
 from armreg_embedded.salvage import salvage
 from armreg_embedded.session_log import SessionLog
 from dbc.mcap_log import SEND_INTERVAL, LogWriteError, McapLog, encode_json
@@ -91,6 +92,37 @@ def test_many_small_chunks_are_indexed_for_a_topic_query(tmp_path: Path) -> None
             assert index.message_index_offsets  # every chunk has its message indexes
         t2 = [json.loads(m.data)["i"] for _, _, m in reader.iter_messages(topics=["/t2"])]
     assert t2 == list(range(2, 5000, 4))
+
+
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
+def test_the_log_reader_reads_what_mcap_reads(tmp_path: Path, compression: str) -> None:
+    path = tmp_path / "x.mcap"
+    with McapLog(path, time_origin_ns=0, compression=compression, chunk_size=2048) as log:
+        for i in range(3000):
+            # Out of time order across topics, so chunks overlap in time as a session's do.
+            log.write(f"/t{i % 3}", SCHEMA, 1.0 + i * 1e-3 - (i % 3) * 0.05, {"i": i})
+    with open(path, "rb") as stream:
+        reader = make_reader(stream, validate_crcs=True)
+        expected = [(c.topic, m.log_time, json.loads(m.data))
+                    for _, c, m in reader.iter_messages(log_time_order=True)]
+    window = (expected[100][1], expected[2000][1])
+    with SessionLogFile(path) as opened:
+        # Time order sorts ties stably, as mcap does; the written order is the call order.
+        assert [(m.topic, m.log_time, m.data) for m in opened.messages(None)] == expected
+        assert sorted(m.data["i"] for m in opened.messages(None, in_time_order=False)) == list(
+            range(3000))
+        assert [m.data for m in opened.messages(["/t1"], *window)] == [
+            e[2] for e in expected if e[0] == "/t1" and window[0] <= e[1] < window[1]]
+    # One flipped byte inside a chunk's records: a one-line error, not a wrong message.
+    with open(path, "rb") as stream:
+        summary = make_reader(stream).get_summary()
+    assert summary is not None
+    data = bytearray(path.read_bytes())
+    index = summary.chunk_indexes[len(summary.chunk_indexes) // 2]
+    data[index.chunk_start_offset + index.chunk_length - 20] ^= 0xFF
+    path.write_bytes(bytes(data))
+    with SessionLogFile(path) as opened, pytest.raises(LogError, match="corrupt chunk"):
+        list(opened.messages(None))
 
 
 def test_close_is_idempotent_and_later_writes_are_refused(tmp_path: Path) -> None:

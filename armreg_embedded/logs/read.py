@@ -3,18 +3,33 @@
 from __future__ import annotations
 
 import struct
+import zlib
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
+import lz4.frame
 import orjson
+import zstandard
 from mcap.exceptions import InvalidMagic, McapError
+from mcap.opcode import Opcode
 from mcap.reader import McapReader, make_reader
-from mcap.records import Attachment, Metadata
+from mcap.records import Attachment, Channel, ChunkIndex, Metadata
 
-from armreg_embedded.salvage import LogError
+from dbc.errors import ArmregError
 from dbc.mcap_log import ACTIVE_SUFFIX
+
+#: A chunk record's fixed fields before its compression name: start and end time,
+#: uncompressed size and CRC.
+_CHUNK_HEAD = struct.Struct("<QQQI")
+#: A record's opcode and length, and a message record's fields before its data.
+_RECORD_HEAD = struct.Struct("<BQ")
+_MESSAGE_HEAD = struct.Struct("<HIQQ")
+
+
+class LogError(ArmregError, RuntimeError):
+    """A log that cannot be read, salvaged or analysed; the message says why, in one line."""
 
 
 @dataclass(frozen=True)
@@ -111,7 +126,7 @@ class SessionLogFile:
         except LogError:
             self._stream.close()
             raise
-        self._summary = summary
+        self.summary = summary
         self._statistics = summary.statistics
 
     def close(self) -> None:
@@ -150,11 +165,11 @@ class SessionLogFile:
     def topics(self) -> list[TopicInfo]:
         """Return the channels in topic order with their schema titles and message counts."""
         counts = self._statistics.channel_message_counts
-        schemas = self._summary.schemas
+        schemas = self.summary.schemas
         return sorted(
             (TopicInfo(c.topic, schemas[c.schema_id].name if c.schema_id in schemas else "",
                        int(counts.get(c.id, 0)))
-             for c in self._summary.channels.values()), key=lambda t: t.topic)
+             for c in self.summary.channels.values()), key=lambda t: t.topic)
 
     def messages(self, topics: Iterable[str] | None, start: int | None = None,
                  end: int | None = None, in_time_order: bool = True) -> Iterator[Logged]:
@@ -174,15 +189,80 @@ class SessionLogFile:
         LogError
             If a message is not JSON (a log some other tool wrote, in another encoding).
         """
-        for _, channel, message in self._reader.iter_messages(
-                topics=None if topics is None else list(topics), starting_at=start,
-                ending_before=end, log_time_order=in_time_order):
-            try:
-                data = orjson.loads(message.data)
-            except ValueError:  # orjson.JSONDecodeError, not JSON or not UTF-8
-                raise LogError(f"{self.path}: a message on {channel.topic} is not JSON "
-                               f"(channel encoding {channel.message_encoding!r})") from None
-            yield Logged(channel.topic, message.log_time, message.publish_time, data)
+        chosen = None if topics is None else set(topics)
+        wanted = {c.id: c for c in self.summary.channels.values()
+                  if chosen is None or c.topic in chosen}
+        if not self.summary.chunk_indexes:  # an unchunked MCAP file some other tool wrote
+            for _, channel, message in self._reader.iter_messages(
+                    topics=None if chosen is None else list(chosen), starting_at=start,
+                    ending_before=end, log_time_order=in_time_order):
+                yield self._decoded(channel, (message.log_time, message.publish_time,
+                                              channel.id, message.data))
+            return
+        low = start if start is not None else 0
+        high = end if end is not None else 1 << 64
+        in_order: list[tuple[int, int, int, bytes]] = []
+        for index in self.summary.chunk_indexes:
+            if (index.message_end_time < low or index.message_start_time >= high
+                    or not wanted.keys() & index.message_index_offsets.keys()):
+                continue
+            for found in self._chunk_messages(index):
+                if found[2] not in wanted or not low <= found[0] < high:
+                    continue
+                if in_time_order:
+                    in_order.append(found)
+                else:
+                    yield self._decoded(wanted[found[2]], found)
+        in_order.sort(key=lambda m: m[0])
+        for found in in_order:
+            yield self._decoded(wanted[found[2]], found)
+
+    def _chunk_messages(self, index: ChunkIndex) -> Iterator[tuple[int, int, int, bytes]]:
+        """Yield a chunk's messages as (log time, publish time, channel id, data).
+
+        Parsed here with one ``struct`` call per message rather than mcap's stream reader,
+        which reads field by field: reading a session's million messages takes a second,
+        not twenty.
+        """
+        self._stream.seek(index.chunk_start_offset + _RECORD_HEAD.size)
+        head = self._stream.read(_CHUNK_HEAD.size + 4)
+        crc = _CHUNK_HEAD.unpack_from(head)[3]
+        name_length = struct.unpack_from("<I", head, _CHUNK_HEAD.size)[0]
+        self._stream.seek(name_length + 8, 1)
+        data = self._stream.read(index.compressed_size)
+        if len(data) != index.compressed_size:
+            raise LogError(f"{self.path} is truncated inside a chunk")
+        try:
+            if index.compression == "zstd":
+                data = zstandard.ZstdDecompressor().decompress(
+                    data, max_output_size=index.uncompressed_size)
+            elif index.compression == "lz4":
+                data = lz4.frame.decompress(data)
+            elif index.compression:
+                raise LogError(f"{self.path}: unknown chunk compression "
+                               f"{index.compression!r}")
+        except (zstandard.ZstdError, RuntimeError) as exc:
+            raise LogError(f"{self.path} has a corrupt chunk ({exc})") from None
+        if crc and zlib.crc32(data) != crc:  # 0: the writer computed none
+            raise LogError(f"{self.path} has a corrupt chunk (CRC mismatch)")
+        position, size = 0, len(data)
+        record_head, message_head = _RECORD_HEAD.unpack_from, _MESSAGE_HEAD.unpack_from
+        while position < size:
+            opcode, length = record_head(data, position)
+            body = position + _RECORD_HEAD.size
+            if opcode == Opcode.MESSAGE:
+                channel_id, _, log_time, publish_time = message_head(data, body)
+                yield log_time, publish_time, channel_id, data[body + 22:body + length]
+            position = body + length
+
+    def _decoded(self, channel: Channel, message: tuple[int, int, int, bytes]) -> Logged:
+        """Return a message found by :meth:`_chunk_messages` with its JSON decoded."""
+        try:
+            decoded = orjson.loads(message[3])
+        except ValueError:  # orjson.JSONDecodeError, not JSON or not UTF-8
+            raise LogError(f"{self.path}: a message on {channel.topic} is not JSON "
+                           f"(channel encoding {channel.message_encoding!r})") from None
+        return Logged(channel.topic, message[0], message[1], decoded)
 
     def records(self, topic: str) -> list[dict[str, Any]]:
         """Return every message of a topic, decoded, in log-time order."""
