@@ -20,14 +20,13 @@ from firmware_sim.hand import HandRoute
 from firmware_sim.plant import IDEAL_PLANT, PlantConfig, load_plant
 
 #: The modules of the second worker; every other module runs on the first. Chosen by the
-#: modules' measured times (``pytest -v --durations=0``, summed per module and worker: about
-#: 110 s each in a warm tree): the first worker has the log, demo and pendant-screen modules;
-#: the second the session, playback, real-time and keyed-pendant ones, and test_quality,
-#: whose mypy run takes 6 s more on a fresh clone (no mypy cache yet).
-SECOND_WORKER = frozenset({"test_session", "test_playback", "test_realtime", "test_mcap_log",
-                           "test_fit", "test_arm", "test_plant", "test_hand", "test_drive",
-                           "test_design", "test_protocol_doc", "test_pendant", "test_quality",
-                           "test_cli"})
+#: modules' measured times in a fresh clone (``pytest -v --durations=0``, summed per module
+#: and worker: about 88 s each): the first worker has the log, demo, pendant-screen and
+#: browser modules; the second the session, playback, real-time and keyed-pendant ones, and
+#: test_quality, whose mypy run takes 6 s more on a fresh clone (no mypy cache yet).
+SECOND_WORKER = frozenset({"test_session", "test_playback", "test_realtime", "test_arm",
+                           "test_plant", "test_hand", "test_protocol_doc", "test_pendant",
+                           "test_quality", "test_cli"})
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
