@@ -18,6 +18,7 @@ from __future__ import annotations
 import collections
 import enum
 import math
+import secrets
 import threading
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -129,6 +130,8 @@ class DriveClient:
         From its last STATUS (None before the first).
     rejected_by_drive : int
         Host frames the drive has refused so far (STATUS).
+    following : int
+        The owner of the host the drive follows (STATUS), 0 for none.
     last_status : float or None
         When its last STATUS arrived, s.
     feedback : Feedback or None
@@ -146,6 +149,7 @@ class DriveClient:
     mode: DriveMode | None = None
     fault: FaultCode = FaultCode.NONE
     rejected_by_drive: int = 0
+    following: int = 0
     last_status: float | None = None
     feedback: Feedback | None = None
     version: dict[str, int] | None = None
@@ -164,6 +168,7 @@ class DriveClient:
             self.mode = DriveMode(int(s["mode"]))
             self.fault = FaultCode(int(s["fault_code"]))
             self.rejected_by_drive = int(s["rejected_frames"])
+            self.following = int(s["following"])
             self.last_status = frame.timestamp
         elif frame.kind == "VERSION":
             self.version = {k: int(v) for k, v in s.items()}
@@ -235,11 +240,17 @@ class HostCycle:
         Node ids of the drives.
     host_state : callable
         Returns the supervisor state value the heartbeat carries.
+    owner : int or None
+        This host's owner ID in its heartbeat (1–65535); a random one when None.
 
     Attributes
     ----------
     clients : dict
         The host's view of each drive, by node id.
+    owner : int
+        This host's owner ID.
+    other_hosts : dict
+        Owner IDs of other hosts heard on the bus, with when each was last heard, s.
     rejections : collections.deque of Rejection
         The latest :data:`REJECTIONS_KEPT` frames the host refused (bad DLC, CRC, counter,
         value), oldest first: a hostile bus cannot grow it.
@@ -252,8 +263,10 @@ class HostCycle:
     """
 
     def __init__(self, bus: can.BusABC, clock: TimeBase, nodes: Sequence[NodeId],
-                 host_state: Callable[[], int]) -> None:
+                 host_state: Callable[[], int], owner: int | None = None) -> None:
         self.bus = bus
+        self.owner = owner if owner is not None else 1 + secrets.randbelow(65535)
+        self.other_hosts: dict[int, Seconds] = {}
         self.clock = clock
         self.clients = {n: DriveClient(n) for n in nodes}
         self.rejections: collections.deque[Rejection] = collections.deque(
@@ -267,8 +280,10 @@ class HostCycle:
         self._frame_hooks: list[FrameHook] = []
         self._cycle_hooks: list[CycleHook] = []
         self._estop_requested = threading.Event()
-        self._builder = FrameBuilder()
-        self._checker = FrameChecker(protocol.frame_ids(nodes, [f"DRIVE{n}" for n in nodes]))
+        self._builder = FrameBuilder(self.owner)
+        # The drives' frames, and other hosts' heartbeats: a second master is seen.
+        self._checker = FrameChecker(protocol.frame_ids(nodes, [f"DRIVE{n}" for n in nodes])
+                                     | {protocol.frame_id("HOST_HEARTBEAT")})
         self._heartbeat_period = period("HOST_HEARTBEAT")
         self._next_heartbeat = 0.0
         self._last_rx = -1.0
@@ -351,6 +366,9 @@ class HostCycle:
             if isinstance(result, Rejection):
                 self.rejections.append(result)
                 self.rejected[result.reason] += 1
+            elif isinstance(result, Frame) and result.kind == "HOST_HEARTBEAT":
+                if int(result.signals["owner"]) != self.owner:
+                    self.other_hosts[int(result.signals["owner"])] = msg.timestamp
             elif isinstance(result, Frame) and result.node_id in clients:
                 feedback = clients[result.node_id].digest(result, self._burst_start)
                 if feedback is not None:
@@ -376,10 +394,14 @@ class HostCycle:
             if stream or client.setpoint != setpoint:
                 client.setpoint = setpoint
                 self.send(self._setpoint_frame(node, setpoint))
-        now = self.clock.now()
-        if now >= self._next_heartbeat:
-            self._next_heartbeat = now + self._heartbeat_period
-            self.send(self.build("HOST_HEARTBEAT", None, host_state=self._host_state()))
+        if self.clock.now() >= self._next_heartbeat:
+            self.send_heartbeat()
+
+    def send_heartbeat(self) -> None:
+        """Send the heartbeat now; the next is due one heartbeat period later."""
+        self._next_heartbeat = self.clock.now() + self._heartbeat_period
+        self.send(self.build("HOST_HEARTBEAT", None, host_state=self._host_state(),
+                             owner=self.owner))
 
     def _setpoint_frame(self, node: NodeId, setpoint: SetPoint) -> can.Message:
         """Build a set-point frame, feed-forward clamped to what the DBC can carry."""

@@ -32,6 +32,10 @@ MISSED_HEARTBEATS = 3
 #: How long start-up steps wait for the drives to answer, s.
 ANSWER_TIMEOUT = 0.5
 
+#: A host listens this many heartbeat periods before it sends: long enough to hear a master
+#: already on the bus, whose heartbeat a lost frame or two may hide.
+LISTEN_HEARTBEATS = 3
+
 
 class DriveError(ArmregError, RuntimeError):
     """A drive did not answer, answered with an error, or does not speak our protocol."""
@@ -80,6 +84,7 @@ class DriveGroup:
         self.cycle = HostCycle(connection.bus, self.clock, self.nodes, host_state)
         self.clients = self.cycle.clients
         self._status_period = period("STATUS", self.nodes[0])
+        self._heartbeat_period = period("HOST_HEARTBEAT")
 
     # -- frames ------------------------------------------------------------------------------
 
@@ -120,13 +125,24 @@ class DriveGroup:
     # -- start-up ----------------------------------------------------------------------------
 
     def discover(self) -> None:
-        """Ask every drive for its version and check it speaks this protocol and DBC.
+        """Take the bus, ask every drive for its version and check it speaks this protocol.
+
+        First the host listens, sending nothing, for :data:`LISTEN_HEARTBEATS` heartbeat
+        periods: a bus that already has a master is refused. Then its heartbeat makes the
+        drives follow it, and only then do its commands pass their CRC check.
 
         Raises
         ------
         DriveError
-            Naming the drives that did not answer or answered with another protocol.
+            If another host commands the bus, or naming the drives that did not answer,
+            answered with another protocol or follow another host.
         """
+        self._listen(LISTEN_HEARTBEATS * self._heartbeat_period)
+        if self.cycle.other_hosts:
+            owners = ", ".join(f"{o:#06x}" for o in self.cycle.other_hosts)
+            raise DriveError(f"another host (owner {owners}) already commands the drives on "
+                             f"{self.connection.description}: this one does not start")
+        self.cycle.send_heartbeat()
         for node in self.nodes:
             self.clients[node].version = None
             self.command(node, DriveCommand.REPORT_VERSION)
@@ -146,8 +162,32 @@ class DriveGroup:
                 raise DriveError(f"drive {node} was built from another DBC "
                                  f"(hash {version['dbc_hash']:08x}, ours "
                                  f"{protocol.dbc_hash32():08x})")
-        self.run_until(lambda now: all(c.state is not None for c in self.clients.values()),
-                       2 * self._status_period + ANSWER_TIMEOUT, "STATUS")
+        try:
+            self.run_until(lambda now: all(c.following for c in self.clients.values()),
+                           2 * self._status_period + ANSWER_TIMEOUT, "STATUS")
+        except DriveError:
+            silent = [n for n, c in self.clients.items() if not c.following]
+            raise DriveError(f"drive(s) {silent} follow no host after this one's heartbeat "
+                             f"on {self.connection.description}") from None
+        problem = self._other_owner()
+        if problem is not None:
+            raise DriveError(problem)
+
+    def _listen(self, seconds: float) -> None:
+        """Take in frames for a while, sending nothing."""
+        end = self.clock.now() + seconds
+        while (now := self.clock.now()) < end:
+            self.cycle.receive()
+            self.clock.wait_until(min(self.cycle.next_cycle_after(now), end))
+        self.cycle.receive()
+
+    def _other_owner(self) -> str | None:
+        """Return which drive follows another host than this one, or None."""
+        for node, client in self.clients.items():
+            if client.following not in (0, self.cycle.owner):
+                return (f"drive {node} follows another host (owner {client.following:#06x}, "
+                        f"this one {self.cycle.owner:#06x})")
+        return None
 
     def write_params(self, node: NodeId, values: dict[str, float]) -> None:
         """Write parameters to one drive and verify each by reading it back.
@@ -219,6 +259,9 @@ class DriveGroup:
     def health_problem(self) -> str | None:
         """Return why the drives are not healthy (a fault, missed heartbeats), or None."""
         now = self.clock.now()
+        taken = self._other_owner()
+        if taken is not None:
+            return taken
         for node, client in self.clients.items():
             if client.fault is not FaultCode.NONE or client.state is PowerState.FAULT:
                 return f"drive {node} fault {client.fault.name}"

@@ -111,6 +111,7 @@ class Session:
         self.route: Route | None = None
         self.discovered = False
         self._estop_reason: str | None = None  # asked for by another thread, not yet entered
+        self._other_hosts_noted: set[int] = set()
         self._closed = False
 
     # -- lifecycle ---------------------------------------------------------------------------
@@ -239,6 +240,7 @@ class Session:
         cycle = self.drives.cycle
 
         def decide(now: Seconds) -> bool:
+            self._note_other_hosts()
             reason = self.take_estop()
             if reason is not None:
                 raise PhaseError(f"E-stop: {reason}")
@@ -262,6 +264,7 @@ class Session:
         phase: a fault or a lost drive takes the supervisor to FAULT (E-stop to ESTOP).
         """
         def decide(now: Seconds) -> bool:
+            self._note_other_hosts()
             self.take_estop()
             if self.supervisor.state is SupervisorState.IDLE:
                 problem = self.drives.health_problem()
@@ -270,6 +273,16 @@ class Session:
             return until()
 
         self.drives.run_until(decide, timeout, None)
+
+    def _note_other_hosts(self) -> None:
+        """Warn once of each other host heard on the bus: the drives go on following this one."""
+        heard = self.drives.cycle.other_hosts
+        if len(heard) == len(self._other_hosts_noted):
+            return
+        for owner in heard.keys() - self._other_hosts_noted:
+            self._other_hosts_noted.add(owner)
+            self.note("warning", f"another host (owner {owner:#06x}) is on the bus; the "
+                                 f"drives follow this one ({self.drives.cycle.owner:#06x})")
 
     def _react(self, problem: str) -> None:
         """Take the supervisor to ESTOP (an E-stop seen by a drive) or FAULT."""

@@ -87,6 +87,8 @@ class RejectReason(IntEnum):
     BAD_FRAME_TYPE = 7
     UNDECODABLE = 8
     UNKNOWN_CHOICE = 9
+    #: A heartbeat of a host other than the one the drive follows.
+    FOREIGN_OWNER = 10
 
 
 class ParamOperation(IntEnum):
@@ -276,6 +278,10 @@ class _MessageInfo:
     ranges: dict[str, tuple[float, float]]
     has_counter: bool
     crc_byte: int | None
+    #: The CRC also covers the owner the receiving drive follows (DBC ``OwnerProtected``).
+    owner_protected: bool
+    #: The message names its sender (an ``owner`` signal): its alive counter runs per owner.
+    names_owner: bool
     # Precomputed for the per-frame paths, so a frame allocates no dicts or sets to check.
     #: (name, lo, hi) of every signal the caller gives (all but counter and crc), DBC order.
     build_ranges: tuple[tuple[str, float, float], ...]
@@ -397,6 +403,8 @@ def _catalogue() -> tuple[dict[tuple[str, NodeId | None], _MessageInfo], dict[in
             ranges=ranges,
             has_counter="counter" in names,
             crc_byte=crc_byte,
+            owner_protected=bool(_message_attribute(message, "OwnerProtected")),
+            names_owner="owner" in names,
             build_ranges=tuple((n, lo, hi) for n, (lo, hi) in ranges.items()
                                if n not in ("counter", "crc")),
             build_fields=tuple(f for f in layout.fields if f.name not in ("counter", "crc"))
@@ -409,6 +417,15 @@ def _catalogue() -> tuple[dict[tuple[str, NodeId | None], _MessageInfo], dict[in
         by_kind[(kind, node)] = info
         by_id[message.frame_id] = info
     return by_kind, by_id
+
+
+def _message_attribute(message: Message, name: str) -> int:
+    """Return a message's integer DBC attribute, or the attribute's default (0 if none)."""
+    if message.dbc is not None and name in message.dbc.attributes:
+        return int(str(message.dbc.attributes[name].value))
+    specifics = database().dbc
+    definition = specifics.attribute_definitions.get(name) if specifics is not None else None
+    return int(str(definition.default_value)) if definition is not None else 0
 
 
 def _signal_range(signal: Signal) -> tuple[float, float]:
@@ -446,6 +463,12 @@ def value_table(kind: str, signal: str) -> dict[int, str]:
     signal_def = _kind_info(kind).message.get_signal_by_name(signal)
     choices: Mapping[Any, Any] = signal_def.choices or {}
     return {int(v): str(name) for v, name in choices.items()}
+
+
+def owner_protected(frame_id: int) -> bool:
+    """Return whether a message's CRC covers the owner (DBC attribute ``OwnerProtected``)."""
+    info = _catalogue()[1].get(frame_id)
+    return info is not None and info.owner_protected
 
 
 def within_range(kind: str, signal: str, value: float) -> float:
@@ -510,16 +533,28 @@ def _crc_update(crc: int, data: Iterable[int]) -> int:
     return crc
 
 
-def _crc(arbitration_id: int, data: bytes | bytearray, crc_byte: int) -> int:
-    """Return the CRC-8 SAE J1850 over the ID (2 bytes, little-endian) and the other bytes."""
-    protected = arbitration_id.to_bytes(2, "little") + bytes(data[:crc_byte]) + bytes(
+def _crc(arbitration_id: int, data: bytes | bytearray, crc_byte: int,
+         owner: int | None = None) -> int:
+    """Return the CRC-8 SAE J1850 of a frame, computed the plain way: the reference.
+
+    It covers the ID (2 bytes, little-endian), the owner (2 bytes, little-endian; given for
+    an owner-protected message only) and the data bytes but the CRC's.
+    """
+    sealed = b"" if owner is None else owner.to_bytes(2, "little")
+    protected = arbitration_id.to_bytes(2, "little") + sealed + bytes(data[:crc_byte]) + bytes(
         data[crc_byte + 1:])
     return _crc_update(_CRC_INIT, protected) ^ _CRC_XOROUT
 
 
-def _frame_crc(info: _MessageInfo, data: bytes | bytearray) -> int:
-    """Return the CRC of a frame of a known message (the ID's part precomputed)."""
+def _frame_crc(info: _MessageInfo, data: bytes | bytearray, owner: int) -> int:
+    """Return the CRC of a frame of a known message (the ID's part precomputed).
+
+    An owner-protected message's CRC covers the owner after the ID, as AUTOSAR E2E covers a
+    data ID it never sends: a frame built for another owner fails the check.
+    """
     crc, table = info.crc_seed, _CRC_TABLE
+    if info.owner_protected:
+        crc = table[table[crc ^ (owner & 0xFF)] ^ (owner >> 8)]
     for i in info.crc_positions:
         crc = table[crc ^ data[i]]
     return crc ^ _CRC_XOROUT
@@ -530,10 +565,17 @@ class FrameBuilder:
 
     One builder serves a sender for its whole life, so each message's counter goes up by one
     per frame built.
+
+    Parameters
+    ----------
+    owner : int
+        The host whose frames these are (its ``HOST_HEARTBEAT.owner``), covered by the CRC of
+        owner-protected messages; 0, no owner, is what a drive that follows nobody accepts.
     """
 
-    def __init__(self) -> None:
+    def __init__(self, owner: int = 0) -> None:
         self._counters: dict[int, int] = {}
+        self.owner = owner
 
     def build(self, kind: str, node_id: NodeId | None = None,
               timestamp: Seconds = 0.0, **signals: float) -> can.Message:
@@ -575,7 +617,7 @@ class FrameBuilder:
             payload |= (counter & counter_field.mask) << counter_field.start
         data = bytearray(payload.to_bytes(message.length, "little"))
         if info.crc_byte is not None:
-            data[info.crc_byte] = _frame_crc(info, data)
+            data[info.crc_byte] = _frame_crc(info, data, self.owner)
         return can.Message(arbitration_id=fid, data=data, is_extended_id=False,
                            timestamp=timestamp)
 
@@ -597,7 +639,7 @@ class FrameBuilder:
         if info.has_counter:
             self._counters[message.frame_id] = values["counter"]
         if info.crc_byte is not None:
-            data[info.crc_byte] = _frame_crc(info, data)
+            data[info.crc_byte] = _frame_crc(info, data, self.owner)
         return can.Message(arbitration_id=message.frame_id, data=data, is_extended_id=False,
                            timestamp=timestamp)
 
@@ -627,15 +669,19 @@ class FrameChecker:
     ----------
     listen_ids : iterable of int
         CAN IDs this receiver acts on.
+    owner : int
+        The owner whose owner-protected frames pass the CRC check (0: none); a drive sets it
+        when it starts to follow a host (attribute ``owner``).
     """
 
     #: A counter this far ahead (mod 16) is taken as frames lost; further is a stale frame.
     MAX_COUNTER_JUMP = 7
 
-    def __init__(self, listen_ids: Iterable[int]) -> None:
+    def __init__(self, listen_ids: Iterable[int], owner: int = 0) -> None:
+        self.owner = owner
         self._listen = frozenset(listen_ids)
         self._by_id = _catalogue()[1]
-        self._last_counter: dict[int, int] = {}
+        self._last_counter: dict[int | tuple[int, int], int] = {}
         self.rejected = 0
         self.last_reject = RejectReason.NONE
 
@@ -659,16 +705,16 @@ class FrameChecker:
             return None  # another device's traffic on a shared bus
         info = self._by_id.get(fid)
         if info is None or msg.is_error_frame or msg.is_remote_frame or msg.is_fd:
-            return self._reject(msg, *self._bad_type(msg))
+            return self.reject(msg, *self._bad_type(msg))
         data = msg.data
         length = info.message.length
         if msg.dlc != length or len(data) != length:
-            return self._reject(msg, RejectReason.BAD_DLC, f"DLC {msg.dlc}, expected {length}")
+            return self.reject(msg, RejectReason.BAD_DLC, f"DLC {msg.dlc}, expected {length}")
         crc_byte = info.crc_byte
         if crc_byte is not None:
-            crc = _frame_crc(info, data)
+            crc = _frame_crc(info, data, self.owner)
             if data[crc_byte] != crc:
-                return self._reject(msg, RejectReason.BAD_CRC,
+                return self.reject(msg, RejectReason.BAD_CRC,
                                     f"CRC 0x{data[crc_byte]:02X}, computed 0x{crc:02X}")
         layout = info.layout
         if layout is not None:
@@ -677,29 +723,31 @@ class FrameChecker:
             try:
                 decoded = info.message.decode(bytes(data), decode_choices=False)
             except Exception as exc:  # a hostile payload must never escape as an error
-                return self._reject(msg, RejectReason.UNDECODABLE, str(exc))
+                return self.reject(msg, RejectReason.UNDECODABLE, str(exc))
             if not isinstance(decoded, dict):
-                return self._reject(msg, RejectReason.UNDECODABLE, "not a plain message")
+                return self.reject(msg, RejectReason.UNDECODABLE, "not a plain message")
             signals = {k: v for k, v in decoded.items() if isinstance(v, int | float)}
         for name in info.float_signals:
             if not math.isfinite(signals[name]):
-                return self._reject(msg, RejectReason.NOT_FINITE, f"{name} is {signals[name]}")
+                return self.reject(msg, RejectReason.NOT_FINITE, f"{name} is {signals[name]}")
         for name, allowed in info.choice_items:
             if int(signals[name]) not in allowed:
-                return self._reject(msg, RejectReason.UNKNOWN_CHOICE,
+                return self.reject(msg, RejectReason.UNKNOWN_CHOICE,
                                     f"{name} = {int(signals[name])} is not in the value table")
         if info.has_counter:
             counter = int(signals["counter"])
-            last = self._last_counter.get(fid)
+            # Two hosts' heartbeats share an ID: each sender's counter is checked on its own.
+            stream = (fid, int(signals["owner"])) if info.names_owner else fid
+            last = self._last_counter.get(stream)
             if last is not None:
                 jump = (counter - last) % 16
                 if jump == 0:
-                    return self._reject(msg, RejectReason.REPEATED_COUNTER,
+                    return self.reject(msg, RejectReason.REPEATED_COUNTER,
                                         f"counter {counter} again")
                 if jump > self.MAX_COUNTER_JUMP:
-                    return self._reject(msg, RejectReason.STALE_COUNTER,
+                    return self.reject(msg, RejectReason.STALE_COUNTER,
                                         f"counter {counter} after {last}")
-            self._last_counter[fid] = counter
+            self._last_counter[stream] = counter
         return Frame(info.kind, info.node_id, signals, float(msg.timestamp))
 
     @staticmethod
@@ -709,7 +757,8 @@ class FrameChecker:
             return RejectReason.BAD_FRAME_TYPE, "error, remote or FD frame"
         return RejectReason.UNKNOWN_ID, f"ID 0x{msg.arbitration_id:03X} is not in the DBC"
 
-    def _reject(self, msg: can.Message, reason: RejectReason, detail: str) -> Rejection:
+    def reject(self, msg: can.Message, reason: RejectReason, detail: str) -> Rejection:
+        """Count a frame as rejected; also for a reason of the receiver's own (another owner)."""
         self.rejected += 1
         self.last_reject = reason
         return Rejection(msg.arbitration_id, reason, detail, float(msg.timestamp))

@@ -26,6 +26,7 @@ from dbc.protocol import (
     ParamOperation,
     PowerState,
     Rejection,
+    RejectReason,
 )
 from dbc.timing import period
 from firmware_sim.parameters import ParameterTable
@@ -92,6 +93,8 @@ class DriveFirmware:
         Current operating mode.
     fault : FaultCode
         Latched fault, NONE when healthy.
+    owner : int
+        The host the drive follows (its ``HOST_HEARTBEAT.owner``), 0 for none.
     output_volts : float
         Voltage the power stage applies until the next tick, V.
     """
@@ -103,6 +106,7 @@ class DriveFirmware:
         self.state = PowerState.DISABLED
         self.mode = DriveMode.POSITION
         self.fault = FaultCode.NONE
+        self.owner = 0
         self.output_volts = 0.0
         self.position = 0.0
         self.velocity = 0.0
@@ -146,9 +150,28 @@ class DriveFirmware:
         if isinstance(result, Rejection):
             self.params.values["rejected_frames"] = float(self._checker.rejected)
             return []
+        if result.kind == "HOST_HEARTBEAT" and not self._follows(msg, result):
+            return []
         self._last_host_frame = now
         handler = _HANDLERS.get(result.kind)
         return handler(self, result, now) if handler else []
+
+    def _follows(self, msg: can.Message, heartbeat: Frame) -> bool:
+        """Take the first host heard as the owner; refuse the heartbeat of any other.
+
+        The owner's other frames then pass the CRC check only as built for that owner, so a
+        second host on the bus can neither command this drive nor feed its watchdog; an
+        E-stop, whoever sends it, still stops it.
+        """
+        owner = int(heartbeat.signals["owner"])
+        if self.owner == 0:
+            self.owner = self._checker.owner = owner
+        if owner == self.owner:
+            return True
+        self._checker.reject(msg, RejectReason.FOREIGN_OWNER,
+                             f"heartbeat of owner {owner}, following {self.owner}")
+        self.params.values["rejected_frames"] = float(self._checker.rejected)
+        return False
 
     def _on_estop(self, frame: Frame, now: float) -> list[can.Message]:
         self._enter_fault_reaction(FaultCode.ESTOP, now)
@@ -250,6 +273,7 @@ class DriveFirmware:
         if self._last_host_frame is not None and now - self._last_host_frame > watchdog:
             self._last_host_frame = None  # one expiry, one fault
             self._checker.resync()
+            self.owner = self._checker.owner = 0  # the owner is gone: the next host may follow
             if self.state is PowerState.FAULT:
                 return
             self._enter_fault_reaction(FaultCode.WATCHDOG, now)
@@ -335,7 +359,7 @@ class DriveFirmware:
             frames.append(self._builder.build(
                 "STATUS", self.node_id, now, power_state=self.state, mode=self.mode,
                 fault_code=self.fault, rejected_frames=self._checker.rejected % 65536,
-                last_reject=self._checker.last_reject))
+                last_reject=self._checker.last_reject, following=self.owner))
         if now >= schedule.next_version:
             schedule.next_version = now + self._version_period - 1e-9
             frames.append(self._version_frame(now))

@@ -42,19 +42,29 @@ class BareHost:
     """A host with no supervisor: sends frames by hand, records every frame it gets."""
 
     sim: EmbeddedSimulator
-    builder: FrameBuilder = field(default_factory=FrameBuilder)
     frames: list[Frame] = field(default_factory=list)
+    #: With heartbeats, the host's first frame is one: the drives follow this owner.
+    #: Without, it is owner 0, which only a drive that follows nobody takes.
     heartbeat: bool = True
 
     def __post_init__(self) -> None:
         nodes = protocol.drive_nodes()
+        self.owner = 1 if self.heartbeat else 0
+        self.builder = FrameBuilder(self.owner)
         self.checker = FrameChecker(protocol.frame_ids(nodes, [f"DRIVE{n}" for n in nodes]))
         self._next_heartbeat = 0.0
 
     def send(self, kind: str, node: int | None = None, **signals: float) -> can.Message:
+        if self.heartbeat and self._next_heartbeat == 0.0 and kind != "HOST_HEARTBEAT":
+            self.beat()
         msg = self.builder.build(kind, node, self.sim.now, **signals)
         self.sim.host_bus.send(msg)
         return msg
+
+    def beat(self) -> None:
+        """Send the heartbeat; the next is due 50 ms later."""
+        self._next_heartbeat = self.sim.now + 0.05
+        self.send("HOST_HEARTBEAT", host_state=0, owner=self.owner)
 
     def send_raw(self, msg: can.Message) -> None:
         self.sim.host_bus.send(msg)
@@ -72,8 +82,7 @@ class BareHost:
         end = self.sim.now + seconds
         while self.sim.now < end - 1e-12:
             if self.heartbeat and self.sim.now >= self._next_heartbeat:
-                self.send("HOST_HEARTBEAT", host_state=0)
-                self._next_heartbeat = self.sim.now + 0.05
+                self.beat()
             if each is not None:
                 each(self)
             self.sim.advance_to(min(self.sim.now + period, end))

@@ -93,7 +93,7 @@ def test_set_points_on_change_go_out_only_when_they_change(
     assert len(_sent(bus, "SETPOINT")) == 1
     _cycles(cycle, 3, {1: SetPoint(2.0), 2: SetPoint(2.0)})
     assert len(_sent(bus, "SETPOINT")) == 3
-    decoded = protocol.FrameChecker(protocol.frame_ids(NODES, ["HOST"])).check(
+    decoded = protocol.FrameChecker(protocol.frame_ids(NODES, ["HOST"]), cycle.owner).check(
         _sent(bus, "SETPOINT")[-1])
     assert isinstance(decoded, protocol.Frame) and decoded.signals["position"] == 2.0
     cycle.release([1])  # drive 1 took its own position: the same command goes out again

@@ -82,7 +82,7 @@ def test_watchdog_brings_a_controlled_stop_and_latches(make_host: Callable[..., 
     speeds = {d.node_id: j.velocity_dps for d, j in zip(host.sim.rack.drives,
                                                          host.sim.rack.joints, strict=True)}
     host.heartbeat = False
-    host.send("HOST_HEARTBEAT", host_state=0)  # the last host frame
+    host.send("HOST_HEARTBEAT", host_state=0, owner=host.owner)  # the last host frame
     t0 = host.sim.now
     trace: list[tuple[float, list[PowerState], list[float]]] = []
     host.run(0.6, each=lambda h: trace.append(
@@ -134,6 +134,43 @@ def test_estop_stops_all_three_and_latches(make_host: Callable[..., BareHost]) -
     assert all(host.last("STATUS", n).signals["fault_code"] == FaultCode.ESTOP for n in NODES)
 
 
+def test_a_drive_follows_only_its_owner_until_the_owner_falls_silent(
+        make_host: Callable[..., BareHost]) -> None:
+    host = make_host()
+    _enable(host, DriveMode.VOLTAGE)
+    drive = host.sim.rack.drives[0]
+    host.run(0.06)  # a status period
+    assert all(d.owner == host.owner for d in host.sim.rack.drives)
+    assert host.last("STATUS", 1).signals["following"] == host.owner
+    # A second host on the bus: its heartbeat, commands and set-points are refused.
+    second = FrameBuilder(owner=2)
+    rejected = drive.rejected_frames
+    for _ in range(20):
+        host.send_raw(second.build("HOST_HEARTBEAT", None, host.sim.now, host_state=3,
+                                   owner=2))
+        host.send_raw(second.build("SETPOINT", 1, host.sim.now, position=0.0, velocity=0.0,
+                                   voltage=6.0))
+        host.send_raw(second.build("COMMAND", 1, host.sim.now, command=DriveCommand.DISABLE,
+                                   mode=DriveMode.NONE))
+        host.run(0.01)
+    assert drive.rejected_frames - rejected == 60
+    assert drive.state is PowerState.ENABLED and drive.output_volts == 0.0
+    assert host.last("STATUS", 1).signals["last_reject"] in (RejectReason.BAD_CRC,
+                                                             RejectReason.FOREIGN_OWNER)
+    # The second host alone cannot keep the drive's watchdog fed: it trips on the owner's
+    # silence, and then the drive follows whoever it hears next.
+    host.heartbeat = False
+    for _ in range(30):
+        host.send_raw(second.build("HOST_HEARTBEAT", None, host.sim.now, host_state=3,
+                                   owner=2))
+        host.run(0.01)
+    assert drive.fault is FaultCode.WATCHDOG and drive.owner == 2
+    # Its E-stop, like anyone's, stops every drive.
+    host.send_raw(second.build("ESTOP", None, host.sim.now, source=2))
+    host.run(0.05)
+    assert all(d.fault in (FaultCode.WATCHDOG, FaultCode.ESTOP) for d in host.sim.rack.drives)
+
+
 def test_no_joint_passes_its_limits_whatever_is_commanded(
         make_host: Callable[..., BareHost], ideal_plant: PlantConfig) -> None:
     host = make_host()
@@ -180,7 +217,7 @@ def test_bad_frames_are_rejected_counted_and_change_nothing(
     hold = drive.position
     host.send("SETPOINT", 1, position=hold, velocity=0.0, voltage=0.0)
     host.run(0.2)
-    forged = FrameBuilder()  # a second sender: its counters collide with the host's
+    forged = FrameBuilder(host.owner)  # a second sender: its counters collide with the host's
     bad_crc = host.builder.build("SETPOINT", 1, position=hold + 20, velocity=0.0, voltage=0.0)
     bad_crc.data[7] ^= 0xFF
     repeated = forged.build("SETPOINT", 1, position=hold + 20, velocity=0.0, voltage=0.0)
@@ -190,7 +227,7 @@ def test_bad_frames_are_rejected_counted_and_change_nothing(
     nan = host.builder.build("PARAM_REQUEST", 1, param_id=1, operation=2, value=0.0)
     nan.data[2:6] = bytes.fromhex("0000c07f")  # float32 NaN, sealed with a valid CRC below
     from dbc import protocol
-    nan.data[7] = protocol._crc(nan.arbitration_id, nan.data, 7)
+    nan.data[7] = protocol._crc(nan.arbitration_id, nan.data, 7, owner=host.owner)
     kp_before = drive.params["kp"]
     rejected_before = drive.rejected_frames
     for msg in (bad_crc, short, nan):

@@ -43,8 +43,9 @@ class Bench:
 
     def __init__(self, config: JointConfig) -> None:
         self.drive = DriveFirmware(config)
-        self.builder = FrameBuilder()
+        self.builder = FrameBuilder(owner=1)
         self.now = 0.0
+        self.send("HOST_HEARTBEAT", host_state=0, owner=1)  # the drive follows this host
 
     def send(self, kind: str, **signals: float) -> None:
         node = None if kind == "HOST_HEARTBEAT" else self.drive.node_id
@@ -59,7 +60,7 @@ class Bench:
 
     def tick(self, counts: int) -> float:
         if round(self.now / PERIOD) % 10 == 0:
-            self.send("HOST_HEARTBEAT", host_state=0)
+            self.send("HOST_HEARTBEAT", host_state=0, owner=1)
         self.drive.tick(self.now, counts)
         self.now += PERIOD
         return self.drive.output_volts

@@ -66,7 +66,7 @@ def test_every_message_round_trips(name: str) -> None:
 
 def test_counter_advances_and_crc_covers_the_id() -> None:
     builder = FrameBuilder()
-    frames = [builder.build("HOST_HEARTBEAT", host_state=0) for _ in range(17)]
+    frames = [builder.build("HOST_HEARTBEAT", host_state=0, owner=1) for _ in range(17)]
     counters = [int(protocol.database().decode_message(f.arbitration_id, f.data)["counter"])
                 for f in frames]
     assert counters == [i % 16 for i in range(17)]
@@ -107,7 +107,7 @@ def test_hostile_frames_are_rejected_with_their_reason() -> None:
     # A NaN sealed with a valid CRC: only the value check can catch it.
     nan = builder.build("PARAM_REQUEST", 1, param_id=1, operation=2, value=0.0)
     nan.data[2:6] = struct.pack("<f", math.nan)
-    nan.data[7] = protocol._crc(nan.arbitration_id, nan.data, 7)
+    nan.data[7] = protocol._crc(nan.arbitration_id, nan.data, 7, owner=builder.owner)
     assert reason(nan) is RejectReason.NOT_FINITE
     remote = can.Message(arbitration_id=good.arbitration_id, is_remote_frame=True, dlc=8,
                          is_extended_id=False)
@@ -120,7 +120,7 @@ def test_unknown_command_value_is_rejected() -> None:
     builder = FrameBuilder()
     msg = builder.build("COMMAND", 1, command=0, mode=0)
     msg.data[0] = 0x77
-    msg.data[7] = protocol._crc(msg.arbitration_id, msg.data, 7)
+    msg.data[7] = protocol._crc(msg.arbitration_id, msg.data, 7, owner=builder.owner)
     result = FrameChecker(ALL_IDS).check(msg)
     assert isinstance(result, Rejection) and result.reason is RejectReason.UNKNOWN_CHOICE
 
@@ -190,12 +190,16 @@ def test_crc_table_equals_crccheck() -> None:
         message = protocol.database().get_message_by_name(name)
         info = protocol._catalogue()[1][message.frame_id]
         assert info.crc_byte is not None
+        assert info.owner_protected is (name != "HOST_HEARTBEAT")
         for _ in range(40):
             data = bytearray(rng.getrandbits(8) for _ in range(8))
-            protected = (message.frame_id.to_bytes(2, "little") + bytes(data[:info.crc_byte])
-                         + bytes(data[info.crc_byte + 1:]))
-            assert protocol._frame_crc(info, data) == Crc8SaeJ1850.calc(protected)
-            assert protocol._crc(message.frame_id, data, info.crc_byte) == Crc8SaeJ1850.calc(
+            owner = rng.randrange(65536)
+            sealed = owner.to_bytes(2, "little") if info.owner_protected else b""
+            protected = (message.frame_id.to_bytes(2, "little") + sealed
+                         + bytes(data[:info.crc_byte]) + bytes(data[info.crc_byte + 1:]))
+            assert protocol._frame_crc(info, data, owner) == Crc8SaeJ1850.calc(protected)
+            assert protocol._crc(message.frame_id, data, info.crc_byte,
+                                 owner if info.owner_protected else None) == Crc8SaeJ1850.calc(
                 protected)
 
 
@@ -204,7 +208,9 @@ def test_fast_build_equals_cantools_with_the_counter_and_crc(name: str) -> None:
     from crccheck.crc import Crc8SaeJ1850
     message = protocol.database().get_message_by_name(name)
     kind, node = _kind_node(name)
-    builder = FrameBuilder()
+    builder = FrameBuilder(owner=0x3A1F)
+    # The owner's bytes are in the CRC of the messages the DBC marks so, and only in theirs.
+    sealed = b"\x1f\x3a" if "OwnerProtected" in message.dbc.attributes else b""
     rng = random.Random(name + "build")
     signal_names = {s.name for s in message.signals}
     for i in range(20):
@@ -218,7 +224,7 @@ def test_fast_build_equals_cantools_with_the_counter_and_crc(name: str) -> None:
         reference = bytearray(message.encode(full, strict=False))
         if "crc" in signal_names:
             at = message.get_signal_by_name("crc").start // 8
-            reference[at] = Crc8SaeJ1850.calc(message.frame_id.to_bytes(2, "little")
+            reference[at] = Crc8SaeJ1850.calc(message.frame_id.to_bytes(2, "little") + sealed
                                               + bytes(reference[:at]) + bytes(reference[at + 1:]))
         assert bytes(built.data) == bytes(reference), (i, values)
 

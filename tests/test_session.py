@@ -289,11 +289,13 @@ def test_a_missing_drive_is_a_clear_error(tmp_path: Path) -> None:
 
 def test_a_drive_built_from_another_dbc_is_refused(tmp_path: Path,
                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    from dbc import protocol
     from firmware_sim.drive import DriveFirmware
 
     def foreign(self: DriveFirmware, now: float) -> object:
         return self._builder.build("VERSION", self.node_id, now, fw_major=1, fw_minor=0,
-                                   fw_patch=0, protocol_version=1, dbc_hash=0x12345678)
+                                   fw_patch=0, protocol_version=protocol.protocol_version(),
+                                   dbc_hash=0x12345678)
 
     monkeypatch.setattr(DriveFirmware, "_version_frame", foreign)
     with open_embedded() as connection, Session(connection, DataPaths.under(tmp_path)) as s, \

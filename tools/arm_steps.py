@@ -38,7 +38,7 @@ def _step(plant_file: Path | None, node: int, blocked: bool) -> tuple[float, flo
     plant = load_plant(plant_file)
     names = protocol.value_table("PARAM_REQUEST", "param_id")
     ids = {name: number for number, name in names.items()}
-    builder = FrameBuilder()
+    builder = FrameBuilder(owner=1)
     with EmbeddedSimulator(plant) as sim:
         def send(kind: str, target: int | None, **signals: float) -> None:
             sim.host_bus.send(builder.build(kind, target, sim.now, **signals))
@@ -46,7 +46,7 @@ def _step(plant_file: Path | None, node: int, blocked: bool) -> tuple[float, flo
         def run(seconds: float, each: Callable[[], None] | None = None) -> None:
             end = sim.now + seconds
             while sim.now < end - 1e-12:
-                send("HOST_HEARTBEAT", None, host_state=0)
+                send("HOST_HEARTBEAT", None, host_state=0, owner=1)
                 if each is not None:
                     each()
                 sim.advance_to(min(sim.now + 0.001, end))

@@ -65,9 +65,9 @@ def _prepare() -> list[tuple[list[can.Message], list[can.Message], list[dict[str
         rx = [drive.build("FEEDBACK", n, timestamp=t, position=10.0 * n + 0.001 * k,
                           velocity=1.5, voltage=0.75, saturated=0, at_limit=0) for n in NODES]
         joints = [_joint(n, k) for n in NODES]
-        slow = [host.build("HOST_HEARTBEAT", timestamp=t, host_state=2)] + [
+        slow = [host.build("HOST_HEARTBEAT", timestamp=t, host_state=2, owner=1)] + [
             drive.build("STATUS", n, timestamp=t, power_state=2, mode=1, fault_code=0,
-                        rejected_frames=0, last_reject=0) for n in NODES]
+                        rejected_frames=0, last_reject=0, following=1) for n in NODES]
         cycles.append((tx, rx, joints, slow))
     return cycles
 

@@ -30,9 +30,10 @@ def run(sim_seconds: float, plant_file: Path | None = None) -> dict[str, float]:
     period = timing.period("SETPOINT", nodes[0])
     heartbeat = timing.period("HOST_HEARTBEAT")
     with EmbeddedSimulator(plant) as sim:
-        builder = FrameBuilder()
+        builder = FrameBuilder(owner=1)
         checker = FrameChecker(protocol.frame_ids(nodes, [f"DRIVE{n}" for n in nodes]))
         bus = sim.host_bus
+        bus.send(builder.build("HOST_HEARTBEAT", None, 0.0, host_state=0, owner=1))
         for node in nodes:
             bus.send(builder.build("PARAM_REQUEST", node, param_id=1, operation=2, value=2.0))
             bus.send(builder.build("COMMAND", node, command=DriveCommand.SHUTDOWN, mode=0))
@@ -45,7 +46,7 @@ def run(sim_seconds: float, plant_file: Path | None = None) -> dict[str, float]:
         for k in range(steps):
             t = k * period
             if k % beat_every == 0:
-                bus.send(builder.build("HOST_HEARTBEAT", None, t, host_state=0))
+                bus.send(builder.build("HOST_HEARTBEAT", None, t, host_state=0, owner=1))
             for node in nodes:
                 angle = 20.0 * math.sin(2 * math.pi * 0.5 * t)
                 speed = 20.0 * math.pi * math.cos(2 * math.pi * 0.5 * t)

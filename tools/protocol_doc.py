@@ -383,7 +383,7 @@ def _allocation_section(all_groups: Sequence[Group]) -> list[str]:
 def _protection_section(all_groups: Sequence[Group]) -> list[str]:
     with_counter = [g.kind for g in all_groups if _protected(g, COUNTER)]
     with_crc = [g.kind for g in all_groups if _protected(g, CRC)]
-    example = protocol.FrameBuilder().build("HOST_HEARTBEAT", host_state=0)
+    example = protocol.FrameBuilder().build("HOST_HEARTBEAT", host_state=0, owner=1)
     check = int(Crc8SaeJ1850.calc(b"123456789"))
     return [
         "## Alive counter and CRC",
@@ -397,8 +397,35 @@ def _protection_section(all_groups: Sequence[Group]) -> list[str]:
         "",
         "Receivers drop a protected frame with a wrong DLC, a bad CRC or a repeated or stale "
         "counter without acting on it. Example, the first HOST_HEARTBEAT of a sender "
-        f"(`host_state` = IDLE, `{COUNTER}` = 0), in candump format: "
+        f"(`host_state` = IDLE, `owner` = 1, `{COUNTER}` = 0), in candump format: "
         f"`{example.arbitration_id:03X}#{bytes(example.data).hex().upper()}`.",
+        "",
+    ]
+
+
+def _ownership_section(all_groups: Sequence[Group]) -> list[str]:
+    owned = [g.kind for g in all_groups if protocol.owner_protected(g.first.frame_id)]
+    return [
+        "## Ownership: one master per bus",
+        "",
+        "Each host picks a random `owner` ID (1–65535) per session and sends it in every "
+        "`HOST_HEARTBEAT`. A drive follows the first owner whose heartbeat it hears and "
+        "reports it in `STATUS.following` (0: none). The CRC of the owner-protected "
+        "messages (attribute `OwnerProtected` = 1: " + ", ".join(owned) + ") also covers "
+        "the owner, as two bytes little-endian after the frame ID, the way AUTOSAR E2E "
+        "covers a data ID it never sends: a frame another host built fails the drive's "
+        "CRC check (`BAD_CRC`) and is never acted on, and another host's heartbeat is "
+        "rejected as `FOREIGN_OWNER`; neither feeds the watchdog. The alive counter of a "
+        "message that names its sender (`owner`) is checked per sender.",
+        "",
+        "- A drive stops following its owner when the owner's frames stop for the watchdog "
+        "timeout (it also trips the watchdog then); the next host heard becomes the owner. "
+        "Until a drive follows a host, it takes owner-protected frames sealed with owner 0.",
+        "- `ESTOP` is not owner-protected: any node on the bus can stop every drive.",
+        "- A host listens, sending nothing, for three heartbeat periods before it takes the "
+        "bus, and refuses to start if it hears another host's heartbeat; after its own first "
+        "heartbeat it refuses a drive whose `STATUS.following` names another host. Once "
+        "running, a host that hears another one warns and keeps control.",
         "",
     ]
 
@@ -408,7 +435,8 @@ def _message_section(group: Group) -> list[str]:
     counter, crc = _protected(group, COUNTER), _protected(group, CRC)
     protection = ", ".join(
         f"{label} `{s.name}` ({_signal_bits(s)})"
-        for label, s in (("alive counter", counter), ("CRC", crc)) if s is not None)
+        for label, s in (("alive counter", counter), ("CRC", crc)) if s is not None) + (
+        ", owner in the CRC" if protocol.owner_protected(message.frame_id) else "")
     lines = [
         f"### {group.title}",
         "",
@@ -524,7 +552,7 @@ def render(load: BusLoad | None = None) -> str:
     all_groups = groups()
     lines = [
         *_header(), *_nodes_section(), *_allocation_section(all_groups),
-        *_protection_section(all_groups), "## Messages", "",
+        *_protection_section(all_groups), *_ownership_section(all_groups), "## Messages", "",
     ]
     for group in all_groups:
         lines += _message_section(group)
