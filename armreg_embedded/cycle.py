@@ -53,6 +53,11 @@ BURST_GAP = 5e-6
 #: wait for each other on the bus; the host's burst (0.54 ms) ends before the next feedback.
 CYCLE_PHASE = 0.0009
 
+#: A drive heard from again after this many STATUS periods of silence may have restarted
+#: (power cycled, cable back): its alive counters are then taken as they come, as a drive
+#: takes the host's after its watchdog expired.
+RESTART_STATUS_PERIODS = 3
+
 #: Refused frames kept with their details (all are counted, by reason).
 REJECTIONS_KEPT = 100
 
@@ -286,6 +291,11 @@ class HostCycle:
                                      | {protocol.frame_id("HOST_HEARTBEAT")})
         self._heartbeat_period = period("HOST_HEARTBEAT")
         self._next_heartbeat = 0.0
+        # A drive silent this long may have restarted, its alive counters from 0 (see receive).
+        self._restart_gap = RESTART_STATUS_PERIODS * period("STATUS", nodes[0])
+        self._drive_ids = {n: protocol.frame_ids([n], [f"DRIVE{n}"]) for n in nodes}
+        self._node_of = {fid: n for n, ids in self._drive_ids.items() for fid in ids}
+        self._last_heard = dict.fromkeys(nodes, -math.inf)
         self._last_rx = -1.0
         self._burst_start = 0.0
         self._anchor: Seconds | None = None  # when cycles fall, modulo the period
@@ -362,6 +372,11 @@ class HostCycle:
             if abs(start - self._last_rx) > BURST_GAP:
                 self._burst_start = start
             self._last_rx = msg.timestamp
+            node = self._node_of.get(msg.arbitration_id)
+            if node is not None:
+                if msg.timestamp - self._last_heard[node] > self._restart_gap:
+                    self._checker.resync(self._drive_ids[node])
+                self._last_heard[node] = msg.timestamp
             result = self._checker.check(msg)
             if isinstance(result, Rejection):
                 self.rejections.append(result)

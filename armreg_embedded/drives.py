@@ -83,7 +83,8 @@ class DriveGroup:
         self.nodes = tuple(nodes) if nodes is not None else protocol.drive_nodes()
         self.cycle = HostCycle(connection.bus, self.clock, self.nodes, host_state)
         self.clients = self.cycle.clients
-        self._status_period = period("STATUS", self.nodes[0])
+        #: The drives' STATUS period, s.
+        self.status_period = period("STATUS", self.nodes[0])
         self._heartbeat_period = period("HOST_HEARTBEAT")
 
     # -- frames ------------------------------------------------------------------------------
@@ -164,7 +165,7 @@ class DriveGroup:
                                  f"{protocol.dbc_hash32():08x})")
         try:
             self.run_until(lambda now: all(c.following for c in self.clients.values()),
-                           2 * self._status_period + ANSWER_TIMEOUT, "STATUS")
+                           2 * self.status_period + ANSWER_TIMEOUT, "STATUS")
         except DriveError:
             silent = [n for n, c in self.clients.items() if not c.following]
             raise DriveError(f"drive(s) {silent} follow no host after this one's heartbeat "
@@ -251,7 +252,7 @@ class DriveGroup:
         self.run_until(
             lambda now: all(self.clients[n].state is state
                         and mode in (DriveMode.NONE, self.clients[n].mode) for n in nodes),
-            ANSWER_TIMEOUT + 2 * self._status_period,
+            ANSWER_TIMEOUT + 2 * self.status_period,
             f"drive(s) {list(nodes)} to reach {state.name}")
 
     # -- health ------------------------------------------------------------------------------
@@ -266,7 +267,7 @@ class DriveGroup:
             if client.fault is not FaultCode.NONE or client.state is PowerState.FAULT:
                 return f"drive {node} fault {client.fault.name}"
             if client.last_status is not None and (
-                    now - client.last_status > MISSED_HEARTBEATS * self._status_period):
+                    now - client.last_status > MISSED_HEARTBEATS * self.status_period):
                 return (f"drive {node} missed {MISSED_HEARTBEATS} heartbeats "
                         f"(last status {now - client.last_status:.3f} s ago)")
         return None

@@ -127,6 +127,7 @@ class Session:
             gc.collect()
             gc.freeze()
         self.drives.discover()
+        self._reset_lost_host()
         for node in self.drives.nodes:
             read = self.drives.read_param
             self.limits[node] = JointLimits(
@@ -139,6 +140,24 @@ class Session:
             self.drives.clients.items()})
         self.note("info", f"drives {list(self.drives.nodes)} found on "
                           f"{self.connection.description}")
+
+    def _reset_lost_host(self) -> None:
+        """Reset the WATCHDOG faults a previous host left: this host is what they missed.
+
+        A drive's watchdog trips whenever its host stops, cleanly or not, and latches the
+        fault. This session is the new host, so that fault has been answered; any other
+        fault stays latched for the operator to see and reset.
+        """
+        orphans = [n for n, c in self.drives.clients.items() if c.fault is FaultCode.WATCHDOG]
+        if not orphans:
+            return
+        for node in orphans:
+            self.drives.command(node, DriveCommand.FAULT_RESET)
+        self.drives.run_until(
+            lambda now: all(self.drives.clients[n].fault is FaultCode.NONE for n in orphans),
+            2 * self.drives.status_period + 0.5, f"drive(s) {orphans} to reset")
+        self.note("warning", f"drive(s) {orphans} had lost their previous host (fault "
+                             "WATCHDOG): reset")
 
     def close(self) -> Path:
         """Leave the drives disabled, finish the log (idempotent); return the log's path."""
@@ -291,7 +310,18 @@ class Session:
             self.supervisor.estop(f"E-stop reported by drive(s) {estopped}")
         else:
             self.supervisor.fault(problem)
+        self.stop_drives()
         self.note("error", f"{problem}: stopping")
+
+    def stop_drives(self) -> None:
+        """Quick-stop every enabled drive: each brakes under control, then holds.
+
+        The commands go out now and nobody waits for them, so the reaction to a lost drive
+        never hangs on the one that is lost.
+        """
+        for node, client in self.drives.clients.items():
+            if client.state is PowerState.ENABLED:
+                self.drives.command(node, DriveCommand.QUICK_STOP)
 
     def estop(self, reason: str) -> None:
         """Broadcast the E-stop: every drive stops under control and latches the fault."""

@@ -685,12 +685,19 @@ class FrameChecker:
         self.rejected = 0
         self.last_reject = RejectReason.NONE
 
-    def resync(self) -> None:
+    def resync(self, ids: Iterable[int] | None = None) -> None:
         """Forget the alive counters, so the next frame of each message is taken as it comes.
 
-        Used after a watchdog expiry or a reset, when the sender may have restarted.
+        Used after a watchdog expiry, a reset or a sender's silence, when the sender may have
+        restarted; ``ids`` limits it to those messages (all when None).
         """
-        self._last_counter.clear()
+        if ids is None:
+            self._last_counter.clear()
+            return
+        chosen = frozenset(ids)
+        for stream in [k for k in self._last_counter
+                       if (k[0] if isinstance(k, tuple) else k) in chosen]:
+            del self._last_counter[stream]
 
     def check(self, msg: can.Message) -> Frame | Rejection | None:
         """Check one received frame; never raises.

@@ -81,6 +81,13 @@ class DriveRack:
         """Cut a drive off the bus and its power (a cable pulled): it hears and says nothing."""
         self.unplugged.add(node_id)
 
+    def plug(self, node_id: int) -> None:
+        """Put an unplugged drive back: it powers up afresh, as after a power cycle."""
+        if node_id in self.unplugged:
+            self.unplugged.discard(node_id)
+            index = [d.node_id for d in self.drives].index(node_id)
+            self.drives[index] = DriveFirmware(self.plant.joints[index])
+
     def start_hand(self, now: float) -> None:
         """Let the hand grip the arm and start along its route now."""
         if self.hand is not None and self.hand_started is None:

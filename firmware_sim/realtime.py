@@ -38,9 +38,11 @@ TRUTH_SCHEMA: dict[str, Any] = {
                     "mode": {"type": "string"},
                     "fault": {"type": "string"},
                     "rejected_frames": {"type": "integer"},
+                    "plugged": {"type": "boolean",
+                                "description": "On the bus and powered (fault injection)"},
                 },
                 "required": ["node_id", "angle_deg", "velocity_dps", "applied_volts",
-                             "power_state", "mode", "fault", "rejected_frames"],
+                             "power_state", "mode", "fault", "rejected_frames", "plugged"],
             },
         },
     },
@@ -54,7 +56,8 @@ def truth_message(rack: DriveRack) -> dict[str, Any]:
         {"node_id": drive.node_id, "angle_deg": joint.angle_deg,
          "velocity_dps": joint.velocity_dps, "applied_volts": joint.applied_volts,
          "power_state": drive.state.name, "mode": drive.mode.name, "fault": drive.fault.name,
-         "rejected_frames": drive.rejected_frames}
+         "rejected_frames": drive.rejected_frames,
+         "plugged": drive.node_id not in rack.unplugged}
         for drive, joint in zip(rack.drives, rack.joints, strict=True)
     ]}
 
@@ -67,14 +70,17 @@ def run_realtime(rack: DriveRack, bus: can.BusABC, duration: float | None = None
     Frames are handled as they arrive; drive ticks run on schedule, catching up if the
     process was held up. Waiting happens only in ``bus.recv``, never in control code.
     """
-    log = McapLog(truth_log, profile="armreg") if truth_log is not None else None
+    # The log's time line is the drives' own: Unix time of their t = 0, taken with it, so
+    # that it lines up with a host's session log (starting the log's writer takes a while).
+    origin_ns, start = time.time_ns(), time.monotonic()
+    log = McapLog(truth_log, time_origin_ns=origin_ns, profile="armreg") \
+        if truth_log is not None else None
     if log is not None:
         major, minor, patch = FIRMWARE_VERSION
         log.metadata("armreg-sim", {
             "firmware_version": f"{major}.{minor}.{patch}", "dbc_sha256": protocol.dbc_sha256(),
             "plant": rack.plant.source,
             "joints": json.dumps([vars(j) for j in rack.plant.joints])})
-    start = time.monotonic()
     next_truth = 0.0
     try:
         while keep_running():

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import importlib.util
+import os
 import sys
 from collections.abc import Callable, Iterator
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
@@ -17,16 +19,35 @@ from dbc.protocol import DriveCommand, DriveMode, Frame, FrameBuilder, FrameChec
 from firmware_sim.arm import REPRESENTATIVE_POSE_DEG, MujocoArm
 from firmware_sim.embedded import EmbeddedSimulator
 from firmware_sim.hand import HandRoute
+from firmware_sim.netns import NamespaceUnavailableError, network_namespace
 from firmware_sim.plant import IDEAL_PLANT, PlantConfig, load_plant
 
 #: The modules of the second worker; every other module runs on the first. Chosen by the
 #: modules' measured times in a fresh clone (``pytest -v --durations=0``, summed per module
 #: and worker: about 88 s each): the first worker has the log, demo, pendant-screen and
-#: browser modules; the second the session, playback, real-time and keyed-pendant ones, and
+#: browser modules; the second the session, playback, cross-process and keyed-pendant ones, and
 #: test_quality, whose mypy run takes 6 s more on a fresh clone (no mypy cache yet).
-SECOND_WORKER = frozenset({"test_session", "test_playback", "test_realtime", "test_arm",
+SECOND_WORKER = frozenset({"test_session", "test_playback", "test_processes", "test_arm",
                            "test_plant", "test_hand", "test_protocol_doc", "test_pendant",
                            "test_quality", "test_cli"})
+
+
+def _unavailable(reason: str) -> None:
+    """Skip without a network namespace, but never in CI (DESIGN.md): there it must exist."""
+    if os.environ.get("CI"):
+        pytest.fail(f"{reason} (CI is set: the cross-process test must run)")
+    pytest.skip(reason)
+
+
+@pytest.fixture
+def netns() -> Iterator[str]:
+    """A network namespace of the test's own, where udp_multicast stays."""
+    with ExitStack() as stack:
+        try:
+            name = stack.enter_context(network_namespace(f"armreg-test-{os.getpid()}"))
+        except NamespaceUnavailableError as exc:
+            _unavailable(str(exc))
+        yield name
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
