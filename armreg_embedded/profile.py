@@ -18,10 +18,15 @@ from typing import Any
 
 from armreg_embedded.fit import JointModel
 from dbc.errors import ArmregError
+from dbc.files import MIB, read_json
 from dbc.typechecking import NodeId
 
 PROFILE_FORMAT = "armreg-profile"
 PROFILE_VERSION = 1
+#: The largest profile read: a joint's model and gains with their provenance and verification
+#: take a few kB, fifteen joints (every node id) well under 100 kB; a larger file is some other
+#: file, refused unread.
+PROFILE_MAX_BYTES = 1 * MIB
 
 #: Model keys, all finite numbers (K, a > 0; the rest >= 0).
 MODEL_KEYS = ("K", "a", "coulomb", "K_std", "a_std", "coulomb_std")
@@ -204,12 +209,7 @@ class Profile:
         ProfileError
             With one line naming the file and what is wrong.
         """
-        try:
-            document = json.loads(path.read_text(encoding="utf-8"))
-        except OSError as exc:
-            raise ProfileError(f"{path}: cannot read: {exc.strerror}") from None
-        except json.JSONDecodeError as exc:
-            raise ProfileError(f"{path}: not JSON: {exc.msg} (line {exc.lineno})") from None
+        document = read_json(path, str(path), PROFILE_MAX_BYTES, "a profile", ProfileError)
         try:
             return cls._from_json(document)
         except ProfileError as exc:

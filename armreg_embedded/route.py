@@ -24,9 +24,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dbc.errors import ArmregError
+from dbc.files import MIB, check_last_line_ends, read_json, read_text
 
 CSV_HEADER = ("t", "j1", "j2", "j3")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+
+#: The largest route file read: a route is sampled at the feedback period (2 ms), each row
+#: about 75 bytes, so two hours of teach are 270 MB; a larger file is no route, refused unread.
+ROUTE_MAX_BYTES = 256 * MIB
+#: The largest provenance file (``<name>.json``) read: its few keys take a few hundred bytes.
+ROUTE_INFO_MAX_BYTES = 1 * MIB
 
 
 class RouteError(ArmregError, ValueError):
@@ -108,8 +115,19 @@ class Route:
     @classmethod
     def from_csv(cls, text: str, name: str, source: str,
                  info: dict[str, Any] | None = None) -> Route:
-        """Parse CSV text ``t,j1,j2,j3``; ``source`` names the file in errors."""
-        rows = list(csv.reader(io.StringIO(text)))
+        """Parse CSV text ``t,j1,j2,j3``; ``source`` names the file in errors.
+
+        Raises
+        ------
+        RouteError
+            If the text is no route, or its last row has no line end (a file cut short).
+        """
+        check_last_line_ends(text, source, RouteError)
+        reader = csv.reader(io.StringIO(text))
+        try:
+            rows = list(reader)
+        except csv.Error as exc:  # a line longer than csv's field limit
+            raise RouteError(f"{source}: row {reader.line_num}: {exc}") from None
         if not rows or tuple(c.strip() for c in rows[0]) != CSV_HEADER:
             raise RouteError(f"{source}: header must be {','.join(CSV_HEADER)}")
         values: list[list[float]] = []
@@ -141,6 +159,11 @@ def check_name(name: str) -> str:
         raise RouteError(f"route name {name!r}: use letters, digits, '_', '-', '.' "
                          "(at most 64, starting with a letter or digit)")
     return name
+
+
+def _read_route(path: Path) -> str:
+    """Return the text of a route file, refused with a RouteError if it is no route's."""
+    return read_text(path, str(path), ROUTE_MAX_BYTES, "a route", RouteError)
 
 
 def _write_atomic(path: Path, text: str) -> None:
@@ -194,19 +217,17 @@ class RouteStore:
             known = ", ".join(self.names()) or "none"
             raise RouteError(f"no route {name!r} in {self.folder} (stored: {known})")
         meta = path.with_suffix(".json")
-        try:
-            info = json.loads(meta.read_text(encoding="utf-8")) if meta.exists() else {}
-        except json.JSONDecodeError as exc:
-            raise RouteError(f"{meta}: not JSON: {exc.msg}") from None
-        return Route.from_csv(path.read_text(encoding="utf-8"), name, str(path), info)
+        info: Any = {}
+        if meta.exists():
+            info = read_json(meta, str(meta), ROUTE_INFO_MAX_BYTES, "a route's provenance",
+                             RouteError)
+            if not isinstance(info, dict):
+                raise RouteError(f"{meta}: must be a JSON object, got {type(info).__name__}")
+        return Route.from_csv(_read_route(path), name, str(path), info)
 
     def import_csv(self, path: Path, name: str) -> Route:
         """Read a CSV file and store it under a name; the store is unchanged on error."""
-        try:
-            text = path.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise RouteError(f"{path}: cannot read: {exc.strerror}") from None
-        route = Route.from_csv(text, check_name(name), str(path),
+        route = Route.from_csv(_read_route(path), check_name(name), str(path),
                                {"taught_by": "import", "file": str(path)})
         self.save(route)
         return route

@@ -22,9 +22,8 @@ from mcap.records import Attachment, Channel, DataEnd, Header, Message, Metadata
 from mcap.stream_reader import StreamReader
 
 from armreg_embedded.logs.read import LogError, SessionLogFile
-from dbc.mcap_log import ACTIVE_SUFFIX, FLUSH_INTERVAL, McapFileWriter
+from dbc.mcap_log import ACTIVE_SUFFIX, FLUSH_INTERVAL, MAGIC, McapFileWriter
 
-_MAGIC = b"\x89MCAP0\r\n"
 #: Every MCAP record starts with its opcode (1 byte) and the length of its body (8 bytes).
 _RECORD_HEAD = struct.Struct("<BQ")
 
@@ -44,9 +43,9 @@ def _complete_length(stream: IO[bytes], size: int, name: str) -> int:
     its footer (the closing magic is no record).
     """
     stream.seek(0)
-    if stream.read(len(_MAGIC)) != _MAGIC:
+    if stream.read(len(MAGIC)) != MAGIC:
         raise LogError(f"{name} is not an MCAP file (no MCAP magic at its start)")
-    end = len(_MAGIC)
+    end = len(MAGIC)
     while end + _RECORD_HEAD.size <= size:
         stream.seek(end)
         opcode, length = _RECORD_HEAD.unpack(stream.read(_RECORD_HEAD.size))

@@ -96,10 +96,11 @@ class Session:
         self.clock = connection.clock
         self.paths = paths
         self.say = say
+        # Before the log is opened: a bad profile, refused, leaves no unfinished log behind.
+        self.profile = Profile.load_or_empty(paths.profile)
         for salvaged in salvage_leftovers(paths.logs, warn=say):
             say(f"salvaged the log of an interrupted session: {salvaged}")
         self.log = SessionLog(paths.logs, connection.description)
-        self.profile = Profile.load_or_empty(paths.profile)
         self.log.profile(self.profile.to_json())
         self.facts = SessionFacts(self)
         self.drives = DriveGroup(connection, host_state=lambda: int(self.supervisor.state))

@@ -80,7 +80,8 @@ CHUNK_SIZE = 1024 * 1024
 COMPRESSION = "zstd"
 ZSTD_LEVEL = 1
 
-_MAGIC = b"\x89MCAP0\r\n"
+#: What an MCAP file starts and, when finished, ends with.
+MAGIC = b"\x89MCAP0\r\n"
 #: A message record's opcode, body length, channel id, sequence, log time, publish time.
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 _MESSAGE_FIXED = 2 + 4 + 8 + 8
@@ -180,7 +181,7 @@ class McapFileWriter:
         self._start_time: int | None = None
         self._end_time = 0
         self._new_chunk()
-        self._write(_MAGIC + _record_bytes(Header(profile=profile, library=library)))
+        self._write(MAGIC + _record_bytes(Header(profile=profile, library=library)))
 
     def _new_chunk(self) -> None:
         self._parts: list[bytes] = []
@@ -335,7 +336,7 @@ class McapFileWriter:
                                      position), zlib.crc32(summary))
         self._write(summary + _record_bytes(Footer(summary_start=summary_start,
                                                    summary_offset_start=position,
-                                                   summary_crc=crc)) + _MAGIC)
+                                                   summary_crc=crc)) + MAGIC)
         self._stream.flush()
 
 

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from dbc.errors import ArmregError
+from dbc.files import MIB, check_size
 from firmware_sim.plant import JointPhysics, MotorJointConfig, PlantConfig
 
 if TYPE_CHECKING:
@@ -36,6 +37,11 @@ MAX_PHYSICS_STEP = 0.0005
 REPRESENTATIVE_POSE_DEG = (0.0, 25.0, 0.0)
 #: The paper's working range per joint, deg (its hard limits are wider).
 WORKING_RANGE_DEG = ((-60.0, 60.0), (0.0, 50.0), (-60.0, 60.0))
+
+
+#: The largest model file loaded: the paper's arm is 6 kB, a model with its meshes inline a few
+#: MB; a larger file is some other file, refused before MuJoCo reads it whole.
+ARM_MODEL_MAX_BYTES = 64 * MIB
 
 
 class ArmModelError(ArmregError, ValueError):
@@ -336,12 +342,14 @@ def compile_arm(model_file: Path, configs: Sequence[MotorJointConfig],
     Raises
     ------
     ArmModelError
-        If the file cannot be read or compiled, a joint is missing or not a hinge, or the
-        model has no ``tool`` site for a payload; one line naming the file.
+        If the file cannot be read or compiled or is larger than `ARM_MODEL_MAX_BYTES`, a
+        joint is missing or not a hinge, or the model has no ``tool`` site for a payload; one
+        line naming the file.
     """
     import mujoco
 
     label = str(model_file)
+    check_size(model_file, label, ARM_MODEL_MAX_BYTES, "an arm model", ArmModelError)
     try:
         spec = mujoco.MjSpec.from_file(str(model_file))
     except Exception as exc:  # MuJoCo raises plain ValueErrors with multi-line text

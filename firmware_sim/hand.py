@@ -3,19 +3,24 @@
 import csv
 import io
 from bisect import bisect_right
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
 
 from dbc.errors import ArmregError
+from dbc.files import MIB, check_last_line_ends, read_text
 from firmware_sim.plant import HandConfig
 
 CSV_HEADER = ("t", "j1", "j2", "j3")
 """Fixed header of a hand route file: seconds, then each joint's angle in degrees."""
 
 JOINT_COUNT = len(CSV_HEADER) - 1
+
+HAND_ROUTE_MAX_BYTES = 256 * MIB
+"""The largest hand route read: as long as the longest route the host stores, two hours at
+500 rows/s of about 75 bytes; a larger file is no route, refused unread."""
 
 
 class HandRouteError(ArmregError, ValueError):
@@ -106,24 +111,31 @@ class HandRoute:
         Raises
         ------
         HandRouteError
-            If the file cannot be read or is invalid; one line naming the file and the row
-            (its line number, the header being row 1), e.g.
+            If the file cannot be read, is larger than `HAND_ROUTE_MAX_BYTES`, its last row
+            has no line end (a file cut short) or it is invalid; one line naming the file and
+            the row (its line number, the header being row 1), e.g.
             ``hand.csv: row 5: t must increase (1.2 after 1.3)``.
         """
         label = str(path)
-        try:
-            text = path.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as exc:
-            raise HandRouteError(f"{label}: cannot read: {exc}") from exc
+        text = read_text(path, label, HAND_ROUTE_MAX_BYTES, "a hand route", HandRouteError)
+        check_last_line_ends(text, label, HandRouteError)
         reader = csv.reader(io.StringIO(text, newline=""))
-        header = next(reader, [])
+
+        def records() -> Iterator[list[str]]:
+            try:
+                yield from reader
+            except csv.Error as exc:  # a line longer than csv's field limit
+                raise HandRouteError(f"{label}: row {reader.line_num}: {exc}") from None
+
+        lines = records()
+        header = next(lines, [])
         if tuple(header) != CSV_HEADER:
             raise HandRouteError(
                 f"{label}: row 1: header must be {','.join(CSV_HEADER)!r}, got {','.join(header)!r}"
             )
         samples: list[list[float]] = []
         rows: list[int] = []
-        for record in reader:
+        for record in lines:
             if not record:
                 continue
             if len(record) != len(CSV_HEADER):

@@ -9,6 +9,7 @@ from typing import Any, Protocol, TypeVar
 
 from dbc import drive_law
 from dbc.errors import ArmregError
+from dbc.files import MIB, read_text
 from dbc.joint_equation import JointEquation
 
 ARMS = Path(__file__).resolve().parent / "arms"
@@ -22,6 +23,10 @@ IDEAL_PLANT = ARMS / "paper_joints.toml"
 
 NODE_ID_RANGE = range(1, 16)
 """CAN node ids a drive may use (4 bits, 0 reserved for broadcast)."""
+
+PLANT_MAX_BYTES = 1 * MIB
+"""The largest plant file read: the packaged ones are 2-4 kB, and fifteen joints with their
+comments stay within tens of kB; a larger file is some other file, refused unread."""
 
 
 class PlantFileError(ArmregError, ValueError):
@@ -397,9 +402,10 @@ def load_plant(path: Path | None = None) -> PlantConfig:
     Raises
     ------
     PlantFileError
-        If the file or its model cannot be read, is not TOML, names a joint the model does
-        not have, or any value is missing, of the wrong type or out of range. The message
-        is one line naming the file, the joint (index in the file and node id) and the key,
+        If the file or its model cannot be read, is larger than `PLANT_MAX_BYTES`, is not
+        TOML, names a joint the model does not have, or any value is missing, of the wrong
+        type or out of range. The message is one line naming the file, the joint (index in
+        the file and node id) and the key,
         e.g. ``plant.toml: joint 2 (node 2): K must be > 0, got -3``.
     """
     if path is None:
@@ -408,12 +414,13 @@ def load_plant(path: Path | None = None) -> PlantConfig:
         source = label = str(path)
         plant_file = path
     folder = plant_file.parent
+    text = read_text(plant_file, label, PLANT_MAX_BYTES, "a plant file", PlantFileError)
     try:
-        document = tomllib.loads(plant_file.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise PlantFileError(f"{label}: cannot read: {exc}") from exc
+        document = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise PlantFileError(f"{label}: invalid TOML: {exc}") from exc
+    except RecursionError:  # "a = [[[[…": tomllib recurses per level
+        raise PlantFileError(f"{label}: invalid TOML: nested too deeply") from None
 
     try:
         _check_keys(document, allowed=["arm", "joint", "hand"], required=[])

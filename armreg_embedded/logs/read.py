@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import struct
 import zlib
 from collections.abc import Iterable, Iterator
@@ -12,13 +13,13 @@ from typing import IO, Any
 import lz4.frame
 import orjson
 import zstandard
-from mcap.exceptions import InvalidMagic, McapError
+from mcap.exceptions import McapError
 from mcap.opcode import Opcode
-from mcap.reader import McapReader, make_reader
+from mcap.reader import McapReader, SeekingReader
 from mcap.records import Attachment, Channel, ChunkIndex, Metadata
 
 from dbc.errors import ArmregError
-from dbc.mcap_log import ACTIVE_SUFFIX
+from dbc.mcap_log import ACTIVE_SUFFIX, MAGIC
 
 #: A chunk record's fixed fields before its compression name: start and end time,
 #: uncompressed size and CRC.
@@ -97,7 +98,8 @@ class SessionLogFile:
     Raises
     ------
     LogError
-        If it cannot be read, is no MCAP file, or is an unfinished leftover.
+        If it cannot be read, is no MCAP file, is cut short, claims a record longer than
+        itself, or is an unfinished leftover.
     """
 
     def __init__(self, path: Path) -> None:
@@ -110,24 +112,38 @@ class SessionLogFile:
         except OSError as exc:
             raise LogError(f"{path}: {exc.strerror}") from None
         try:
-            self._reader: McapReader = make_reader(self._stream)
+            self._size = os.fstat(self._stream.fileno()).st_size
+            self._check_magic()
+            # A record longer than the file is a corrupt length: refused before mcap
+            # allocates what it claims (up to 4 GiB by default).
+            self._reader: McapReader = SeekingReader(self._stream, record_size_limit=self._size)
             self.header = self._reader.get_header()
             summary = self._reader.get_summary()
             if summary is None or summary.statistics is None:
                 raise LogError(f"{path} has no summary: not a finished log")
             self.metadata: list[Metadata] = list(self._reader.iter_metadata())
             self.attachments: list[Attachment] = list(self._reader.iter_attachments())
-        except InvalidMagic:
-            self._stream.close()
-            raise LogError(f"{path} is not an MCAP file") from None
         except (McapError, ValueError, struct.error) as exc:
             self._stream.close()
-            raise LogError(f"{path} is not a readable MCAP log ({exc})") from None
+            raise LogError(f"{path} is not a readable MCAP log "
+                           f"({str(exc) or type(exc).__name__})") from None
         except LogError:
             self._stream.close()
             raise
         self.summary = summary
         self._statistics = summary.statistics
+
+    def _check_magic(self) -> None:
+        """Refuse a file that is no MCAP file, or one cut short (a finished one ends in magic)."""
+        if self._size == 0:
+            raise LogError(f"{self.path} is empty")
+        if self._stream.read(len(MAGIC)) != MAGIC:
+            raise LogError(f"{self.path} is not an MCAP file")
+        self._stream.seek(max(self._size - len(MAGIC), 0))
+        if self._size < 2 * len(MAGIC) or self._stream.read(len(MAGIC)) != MAGIC:
+            raise LogError(f"{self.path} is truncated: it does not end as a finished MCAP "
+                           "log does")
+        self._stream.seek(0)  # where the reader expects the magic again
 
     def close(self) -> None:
         """Close the file."""
@@ -224,6 +240,10 @@ class SessionLogFile:
         which reads field by field: reading a session's million messages takes a second,
         not twenty.
         """
+        if (index.chunk_start_offset + index.chunk_length > self._size
+                or index.compressed_size > index.chunk_length):
+            # Checked before the read below, which would allocate the size claimed.
+            raise LogError(f"{self.path} has a corrupt chunk index (a chunk past its end)")
         self._stream.seek(index.chunk_start_offset + _RECORD_HEAD.size)
         head = self._stream.read(_CHUNK_HEAD.size + 4)
         crc = _CHUNK_HEAD.unpack_from(head)[3]
