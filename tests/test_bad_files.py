@@ -243,7 +243,8 @@ EXPECTED: dict[str, dict[str, str]] = {
     "hand route (firmware_sim)": {**_HAND, "invalid": "row 2: t must be >= 0, got -1.0"},
     "MCAP log": {
         "garbage": "is not an MCAP file",
-        "invalid": "has a corrupt chunk (decompression error: Data corruption detected)",
+        # zstd's own check or the chunk's CRC, whichever the flipped bytes trip first
+        "invalid": "has a corrupt chunk (",
         "truncated": "is truncated: it does not end as a finished MCAP log does",
         "empty": "is empty",
         "huge": "has a corrupt chunk index (a chunk past its end)",
