@@ -16,6 +16,8 @@ if TYPE_CHECKING:
     # options without loading it.
     import can
 
+    from armreg_embedded.faulty_bus import BusFaults, FaultyBus
+
 
 class TimeBase(Protocol):
     """The clock a session runs on: real time for real drives, virtual for the simulator."""
@@ -61,6 +63,9 @@ class BusSelection:
 
     With no interface and no channel given and no python-can configuration found, the
     embedded simulator is used, built from ``plant`` and ``hand`` (paths, or the defaults).
+    ``inject_loss`` (a share of the frames each way) and ``inject_jitter`` (s, each way) put a
+    :class:`~armreg_embedded.faulty_bus.FaultyBus` between the host and that bus, to try the
+    host's reactions on real drives (docs/safety.md).
     """
 
     interface: str | None = None
@@ -68,10 +73,16 @@ class BusSelection:
     bitrate: int | None = None
     plant: Path | None = None
     hand: Path | None = None
+    inject_loss: float = 0.0
+    inject_jitter: float = 0.0
 
     @staticmethod
     def add_arguments(parser: argparse.ArgumentParser) -> None:
-        """Add ``--interface --channel --bitrate --plant --hand`` to a parser."""
+        """Add ``--interface --channel --bitrate --plant --hand`` to a parser.
+
+        And ``--inject-loss SHARE --inject-jitter S``, hidden from the help: they are for
+        trying the host's reactions to a bad bus, never for work.
+        """
         group = parser.add_argument_group(
             "bus", "as python-can selects a bus (arguments, then its config file); "
                    "with none, the embedded simulated arm")
@@ -82,11 +93,32 @@ class BusSelection:
                            help="plant file (TOML) of the embedded simulator")
         group.add_argument("--hand", type=Path,
                            help="hand route (CSV t,j1,j2,j3) of the embedded simulator")
+        group.add_argument("--inject-loss", type=float, default=0.0, help=argparse.SUPPRESS)
+        group.add_argument("--inject-jitter", type=float, default=0.0, help=argparse.SUPPRESS)
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> BusSelection:
         """Build a selection from parsed ``add_arguments`` options."""
-        return cls(args.interface, args.channel, args.bitrate, args.plant, args.hand)
+        return cls(args.interface, args.channel, args.bitrate, args.plant, args.hand,
+                   args.inject_loss, args.inject_jitter)
+
+    def faults(self) -> BusFaults | None:
+        """Return the faults to inject into the bus, or None for none.
+
+        Raises
+        ------
+        BusError
+            If the loss is no share or the jitter is negative.
+        """
+        if not self.inject_loss and not self.inject_jitter:
+            return None
+        from armreg_embedded.faulty_bus import BusFaults
+
+        try:
+            return BusFaults(drop_tx=self.inject_loss, drop_rx=self.inject_loss,
+                             jitter_tx=self.inject_jitter, jitter_rx=self.inject_jitter)
+        except ValueError as exc:
+            raise BusError(f"--inject-loss/--inject-jitter: {exc}") from None
 
     def python_can_config(self) -> dict[str, Any] | None:
         """Return the python-can bus configuration chosen, or None for the embedded simulator."""
@@ -130,6 +162,19 @@ class Connection:
         """Run in real time meanwhile: a bus always does; the simulator can run ahead of it."""
         return nullcontext()
 
+    def inject(self, faults: BusFaults, seed: int = 0) -> FaultyBus:
+        """Put a fault-injecting bus between the host and this bus; return it.
+
+        Before a session opens on the connection: the session takes bus and clock from it.
+        The connection's clock becomes the faulty bus's, which hands held frames on in time.
+        """
+        from armreg_embedded.faulty_bus import FaultyBus
+
+        bus = FaultyBus(self.bus, self.clock, faults, seed)
+        self.bus, self.clock = bus, bus.clock
+        self.description += f", faults injected: {faults.describe()}"
+        return bus
+
     def close(self) -> None:
         """Shut the bus down (idempotent)."""
         if not self._closed:
@@ -151,13 +196,23 @@ def open_connection(selection: BusSelection, paced: bool = False) -> Connection:
     """Open the selected bus; the embedded simulator when nothing is selected.
 
     The embedded simulator runs in virtual time, as fast as it can, or ``paced`` to the
-    wall clock (a real bus always runs in real time).
+    wall clock (a real bus always runs in real time). Faults the selection asks for are
+    injected between the host and the bus.
 
     Raises
     ------
     BusError
         With one line naming the interface and what went wrong.
     """
+    faults = selection.faults()
+    connection = _open(selection, paced)
+    if faults is not None:
+        connection.inject(faults)
+    return connection
+
+
+def _open(selection: BusSelection, paced: bool) -> Connection:
+    """Open the selected bus as it is (see :func:`open_connection`)."""
     config = selection.python_can_config()
     if config is None:
         from armreg_embedded.simulator import open_embedded  # the simulator only when asked

@@ -9,6 +9,10 @@ set-points under the :class:`SendPolicy` in force and the heartbeat when due, ea
 the frame subscribers (the session log). Everything that blocks (discovery, parameter
 requests, power-state changes, a phase) is this cycle run until something holds.
 
+The bus's own trouble is the cycle's too: a send refused or a receive that fails raises
+:class:`BusFailedError` (told to the failure subscribers first), and error frames are counted
+as a CAN controller counts errors (:meth:`HostCycle.bus_problem`).
+
 Subscribers are called per frame: a subscription is a hook in a plain list, so the hot path
 costs one call per subscriber and nothing else.
 """
@@ -27,6 +31,7 @@ import can
 
 from armreg_embedded.connection import TimeBase
 from dbc import protocol
+from dbc.errors import ArmregError
 from dbc.protocol import (
     DriveMode,
     FaultCode,
@@ -55,6 +60,15 @@ CYCLE_PHASE = 0.0009
 #: Refused frames kept with their details (all are counted, by reason).
 REJECTIONS_KEPT = 100
 
+#: The host's error counter, kept as a CAN controller keeps its transmit error counter
+#: (ISO 11898-1): up by ERROR_STEP for every error frame, down by one for every good frame,
+#: and the bus is not to be trusted once it reaches ERROR_PASSIVE, where a controller goes
+#: error-passive. That is a sustained error share above one frame in nine (at the drives'
+#: feedback rate, 1500 frames/s: above about 190 error frames/s), or 16 errors in a row;
+#: an error now and then is counted and forgotten.
+ERROR_STEP = 8
+ERROR_PASSIVE = 128
+
 #: Share of a feedback burst's phase error the cycle corrects at each burst: the cycle follows
 #: the drives' clock (their drift) but not the jitter of when their frames arrive, which on a
 #: network bus (or drives in another process) would otherwise jitter the cycle with them.
@@ -69,6 +83,29 @@ def first_tick_after(sent_at: float, tick_seen: float, loop_hz: float) -> float:
     """
     loop_period = 1.0 / loop_hz
     return tick_seen + math.ceil((sent_at + FRAME_TIME - tick_seen) / loop_period) * loop_period
+
+
+class BusFailedError(ArmregError, RuntimeError):
+    """The bus refused a frame or cannot be read any more; the message says which, one line.
+
+    Parameters
+    ----------
+    what : str
+        What failed, e.g. ``"bus send failed"``.
+    cause : can.CanError
+        What python-can raised.
+    """
+
+    def __init__(self, what: str, cause: can.CanError) -> None:
+        super().__init__(f"{what}: {' '.join(str(cause).split()) or type(cause).__name__}")
+
+
+class SendRefusedError(BusFailedError):
+    """The bus refused a frame (``bus send failed: …``): it may take the next one."""
+
+
+class InterfaceGoneError(BusFailedError):
+    """The bus cannot be read (``bus interface gone: …``): nothing gets through any more."""
 
 
 @dataclass(frozen=True)
@@ -190,8 +227,10 @@ FeedbackHook = Callable[[NodeId, Feedback], None]
 FrameHook = Callable[[can.Message, bool], None]
 #: Called once a cycle with the time, s, after the frames are in and before the decision.
 CycleHook = Callable[[Seconds], None]
+#: Called with a bus failure before it is raised to whatever was running the cycle.
+FailureHook = Callable[[BusFailedError], None]
 
-Hook = TypeVar("Hook", FeedbackHook, FrameHook, CycleHook)
+Hook = TypeVar("Hook", FeedbackHook, FrameHook, CycleHook, FailureHook)
 
 
 class Subscription(Generic[Hook]):
@@ -245,6 +284,10 @@ class HostCycle:
         value), oldest first: a hostile bus cannot grow it.
     rejected : collections.Counter
         Every frame refused since the start, by reason.
+    error_frames : int
+        Error frames received since the start.
+    error_counter : int
+        The error counter (:data:`ERROR_STEP`, :data:`ERROR_PASSIVE`).
     period : float
         The cycle period, the DBC's SETPOINT cycle time, s.
     policy : SendPolicy
@@ -259,6 +302,8 @@ class HostCycle:
         self.rejections: collections.deque[Rejection] = collections.deque(
             maxlen=REJECTIONS_KEPT)
         self.rejected: collections.Counter[RejectReason] = collections.Counter()
+        self.error_frames = 0
+        self.error_counter = 0
         self.period = period("SETPOINT", nodes[0])
         self.policy = SendPolicy.ON_CHANGE
         self._host_state = host_state
@@ -266,6 +311,7 @@ class HostCycle:
         self._feedback_hooks: list[FeedbackHook] = []
         self._frame_hooks: list[FrameHook] = []
         self._cycle_hooks: list[CycleHook] = []
+        self._failure_hooks: list[FailureHook] = []
         self._estop_requested = threading.Event()
         self._builder = FrameBuilder()
         self._checker = FrameChecker(protocol.frame_ids(nodes, [f"DRIVE{n}" for n in nodes]))
@@ -289,6 +335,10 @@ class HostCycle:
     def subscribe_cycles(self, hook: CycleHook) -> Subscription[CycleHook]:
         """Call ``hook(now)`` once a cycle, frames in and before the decision, until cancelled."""
         return Subscription(self._cycle_hooks, hook)
+
+    def subscribe_failures(self, hook: FailureHook) -> Subscription[FailureHook]:
+        """Call ``hook(failure)`` with every bus failure, before it is raised, until cancelled."""
+        return Subscription(self._failure_hooks, hook)
 
     def request_estop(self) -> None:
         """Have the E-stop broadcast first thing in the next cycle; safe from any thread.
@@ -330,19 +380,52 @@ class HostCycle:
         return self._builder.build(kind, node, self.clock.now(), **signals)
 
     def send(self, msg: can.Message) -> None:
-        """Send one frame (and show it to the frame subscribers)."""
+        """Send one frame (and show it to the frame subscribers).
+
+        Raises
+        ------
+        BusFailedError
+            ``bus send failed: …`` if the bus refuses it (the frame did not go out).
+        """
         msg.timestamp = self.clock.now()
-        self.bus.send(msg)
+        try:
+            self.bus.send(msg)
+        except can.CanError as exc:
+            raise self._failure(SendRefusedError("bus send failed", exc)) from None
         for hook in self._frame_hooks:
             hook(msg, True)
 
     def receive(self) -> None:
-        """Take in every frame received so far: decode it, show it to the subscribers."""
+        """Take in every frame received so far: decode it, show it to the subscribers.
+
+        Error frames are counted (:attr:`error_frames`, :attr:`error_counter`), not decoded.
+
+        Raises
+        ------
+        BusFailedError
+            ``bus interface gone: …`` if the bus cannot be read: a receive has nothing to
+            be refused for, so it fails only when the interface is no longer there.
+        """
         clients, feedback_hooks, frame_hooks = self.clients, self._feedback_hooks, self._frame_hooks
-        while (msg := self.bus.recv(0.0)) is not None:
+        recv = self.bus.recv
+        while True:
+            try:
+                msg = recv(0.0)
+            except can.CanError as exc:
+                raise self._failure(InterfaceGoneError("bus interface gone", exc)) from None
+            if msg is None:
+                return
             msg.timestamp = self.clock.from_bus(msg.timestamp)
             for frame_hook in frame_hooks:
                 frame_hook(msg, False)
+            if msg.is_error_frame:
+                # A report of the bus, not a frame of anybody's: it must not move the burst
+                # timing the feedback is stamped by.
+                self.error_frames += 1
+                self.error_counter += ERROR_STEP
+                continue
+            if self.error_counter:
+                self.error_counter -= 1
             start = msg.timestamp - FRAME_TIME
             if abs(start - self._last_rx) > BURST_GAP:
                 self._burst_start = start
@@ -359,6 +442,19 @@ class HostCycle:
                         self._follow(self._burst_start + CYCLE_PHASE)
                     for feedback_hook in feedback_hooks:
                         feedback_hook(result.node_id, feedback)
+
+    def _failure(self, failure: BusFailedError) -> BusFailedError:
+        """Return a bus failure to raise, told to the failure subscribers."""
+        for hook in self._failure_hooks:
+            hook(failure)
+        return failure
+
+    def bus_problem(self) -> str | None:
+        """Return why the bus is not to be trusted (error-passive), or None."""
+        if self.error_counter < ERROR_PASSIVE:
+            return None
+        return (f"bus error-passive: {self.error_frames} error frames, error counter "
+                f"{self.error_counter} (>= {ERROR_PASSIVE})")
 
     def _follow(self, due: Seconds) -> None:
         """Move the cycles' phase a share of the way to fall ``CYCLE_PHASE`` after a burst."""

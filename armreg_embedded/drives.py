@@ -2,7 +2,9 @@
 
 :class:`DriveGroup` owns the :class:`~armreg_embedded.cycle.HostCycle` and offers what runs
 it until something holds: discovery, parameter download with read-back, power-state changes,
-any wait (:meth:`DriveGroup.run_until`), and the drives' health.
+the controlled stop, any wait (:meth:`DriveGroup.run_until`), and the health of the drives
+and their bus. A request or command is sent again until the drive's answer or status shows
+it took effect: a frame lost on the way costs a retry, not the step.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ import struct
 from collections.abc import Callable, Iterable
 
 from armreg_embedded.connection import Connection
-from armreg_embedded.cycle import HostCycle
+from armreg_embedded.cycle import HostCycle, SendPolicy, SendRefusedError
 from dbc import protocol
 from dbc.errors import ArmregError
 from dbc.protocol import (
@@ -31,6 +33,18 @@ MISSED_HEARTBEATS = 3
 
 #: How long start-up steps wait for the drives to answer, s.
 ANSWER_TIMEOUT = 0.5
+
+#: A request unanswered for this many host cycles is sent again. A drive answers a request
+#: when it arrives, so the answer is in within two cycles (a cycle each way, a frame held on
+#: the way adding its delay); ten leave a real drive's slower handler time. A repeated
+#: request does no harm: reads, and writes of the same value.
+REQUEST_RETRY_CYCLES = 10
+
+#: How long a controlled stop is kept up, s: six status periods, for the drives' statuses to
+#: show the stop though some are lost, and the slowest joint's braking (its braking pole
+#: BRAKING_POLE_RATIO + 1 = 4 times its own: 56 /s and faster on the paper's joints) long
+#: done.
+STOP_WAIT = 0.3
 
 
 class DriveError(ArmregError, RuntimeError):
@@ -80,6 +94,13 @@ class DriveGroup:
         self.cycle = HostCycle(connection.bus, self.clock, self.nodes, host_state)
         self.clients = self.cycle.clients
         self._status_period = period("STATUS", self.nodes[0])
+        # A status counts as missed a host cycle after it was due: the host takes a frame in
+        # at its first cycle after it arrives, and an adapter may hand it over late.
+        self._status_timeout = MISSED_HEARTBEATS * self._status_period + self.cycle.period
+        self._request_retry = REQUEST_RETRY_CYCLES * self.cycle.period
+        # A command shows in the drive's next status: up to a status period after it took
+        # effect, and a cycle each way.
+        self._command_retry = self._status_period + 2 * self.cycle.period
 
     # -- frames ------------------------------------------------------------------------------
 
@@ -117,6 +138,28 @@ class DriveGroup:
                 raise DriveError(f"timed out after {timeout:g} s waiting for {what}")
             self.clock.wait_until(min(cycle.next_cycle_after(now), end))
 
+    def _until_taken(self, send: Callable[[], None], taken: Callable[[], bool], retry: float,
+                     timeout: float, what: str | None) -> None:
+        """Run the cycle until ``taken()``, calling ``send()`` at once and every ``retry`` s.
+
+        Raises
+        ------
+        DriveError
+            On timeout when ``what`` names what was awaited.
+        """
+        next_send = -math.inf
+
+        def done(now: Seconds) -> bool:
+            nonlocal next_send
+            if taken():
+                return True
+            if now >= next_send:
+                next_send = now + retry
+                send()
+            return False
+
+        self.run_until(done, timeout, what)
+
     # -- start-up ----------------------------------------------------------------------------
 
     def discover(self) -> None:
@@ -127,12 +170,17 @@ class DriveGroup:
         DriveError
             Naming the drives that did not answer or answered with another protocol.
         """
-        for node in self.nodes:
-            self.clients[node].version = None
-            self.command(node, DriveCommand.REPORT_VERSION)
+        for client in self.clients.values():
+            client.version = None
+
+        def ask() -> None:
+            for node, client in self.clients.items():
+                if client.version is None:
+                    self.command(node, DriveCommand.REPORT_VERSION)
+
         try:
-            self.run_until(lambda now: all(c.version for c in self.clients.values()),
-                           ANSWER_TIMEOUT, "VERSION")
+            self._until_taken(ask, lambda: all(c.version for c in self.clients.values()),
+                              self._request_retry, ANSWER_TIMEOUT, "VERSION")
         except DriveError:
             missing = [n for n, c in self.clients.items() if c.version is None]
             raise DriveError(f"no answer from drive(s) {missing} on "
@@ -172,10 +220,12 @@ class DriveGroup:
                  value: float) -> float:
         client, pid = self.clients[node], param_id(name)
         client.answers.pop(pid, None)
-        self.cycle.send(self.cycle.build("PARAM_REQUEST", node, param_id=pid,
-                                         operation=operation, value=value))
-        self.run_until(lambda now: pid in client.answers, ANSWER_TIMEOUT,
-                       f"drive {node} to answer {operation.name} {name}")
+        self._until_taken(
+            # A new frame each time: a repeated alive counter would be refused.
+            lambda: self.cycle.send(self.cycle.build("PARAM_REQUEST", node, param_id=pid,
+                                                     operation=operation, value=value)),
+            lambda: pid in client.answers, self._request_retry, ANSWER_TIMEOUT,
+            f"drive {node} to answer {operation.name} {name}")
         answer = client.answers[pid]
         if answer.error is not ParamError.OK:
             raise DriveError(f"drive {node} refused {operation.name} {name}"
@@ -201,29 +251,77 @@ class DriveGroup:
             client = self.clients[node]
             if client.state is PowerState.FAULT:
                 raise DriveError(f"drive {node} is in FAULT ({client.fault.name})")
-            if client.state is state and mode in (DriveMode.NONE, client.mode):
-                continue
-            for command in route:
-                if (state is PowerState.ENABLED and client.state is PowerState.ENABLED
-                        and command is DriveCommand.SHUTDOWN):
-                    continue  # already on: a mode change alone
-                self.command(node, command, mode)
-        self.run_until(
-            lambda now: all(self.clients[n].state is state
-                        and mode in (DriveMode.NONE, self.clients[n].mode) for n in nodes),
-            ANSWER_TIMEOUT + 2 * self._status_period,
-            f"drive(s) {list(nodes)} to reach {state.name}")
+
+        def there(node: NodeId) -> bool:
+            client = self.clients[node]
+            return client.state is state and mode in (DriveMode.NONE, client.mode)
+
+        def push() -> None:
+            # From where each drive is by its last status: a retry after a lost frame sends
+            # what is still needed, and a drive ignores a command that does not apply.
+            for node in nodes:
+                if there(node):
+                    continue
+                for command in route:
+                    if (state is PowerState.ENABLED and self.clients[node].state is
+                            PowerState.ENABLED and command is DriveCommand.SHUTDOWN):
+                        continue  # already on: a mode change alone
+                    self.command(node, command, mode)
+
+        self._until_taken(push, lambda: all(there(n) for n in nodes), self._command_retry,
+                          ANSWER_TIMEOUT + 2 * self._status_period,
+                          f"drive(s) {list(nodes)} to reach {state.name}")
+
+    def quick_stop(self) -> list[NodeId]:
+        """Stop the set-points and quick-stop every enabled drive: each brakes, then holds.
+
+        For :data:`STOP_WAIT` the command is sent again until the drive's status shows it,
+        through frames the bus refuses.
+
+        Returns
+        -------
+        list of int
+            The drives whose status has not shown the stop.
+
+        Raises
+        ------
+        InterfaceGoneError
+            If the bus cannot be read (the drives' watchdogs then stop them).
+        """
+        cycle = self.cycle
+        cycle.stop_commanding()
+        cycle.policy = SendPolicy.ON_CHANGE
+        moving = [n for n, c in self.clients.items() if c.state is PowerState.ENABLED]
+
+        def unconfirmed() -> list[NodeId]:
+            return [n for n in moving if self.clients[n].state is PowerState.ENABLED]
+
+        def push() -> None:
+            for node in unconfirmed():
+                self.command(node, DriveCommand.QUICK_STOP)
+
+        end = self.clock.now() + STOP_WAIT
+        while moving and (now := self.clock.now()) < end:
+            try:
+                # Kept up for the whole wait, the stop confirmed or not: the joints brake.
+                self._until_taken(push, lambda: False, self._command_retry, end - now, None)
+            except SendRefusedError:  # the next frame may get through: on at the next cycle
+                self.clock.wait_until(min(cycle.next_cycle_after(self.clock.now()), end))
+        return unconfirmed()
 
     # -- health ------------------------------------------------------------------------------
 
     def health_problem(self) -> str | None:
-        """Return why the drives are not healthy (a fault, missed heartbeats), or None."""
+        """Return why the drives or their bus are not healthy, or None.
+
+        A drive's fault, its missed heartbeats, or the bus error-passive by its error frames.
+        """
         now = self.clock.now()
         for node, client in self.clients.items():
             if client.fault is not FaultCode.NONE or client.state is PowerState.FAULT:
                 return f"drive {node} fault {client.fault.name}"
             if client.last_status is not None and (
-                    now - client.last_status > MISSED_HEARTBEATS * self._status_period):
+                    now - client.last_status > self._status_timeout):
                 return (f"drive {node} missed {MISSED_HEARTBEATS} heartbeats "
                         f"(last status {now - client.last_status:.3f} s ago)")
-        return None
+        return self.cycle.bus_problem()

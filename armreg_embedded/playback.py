@@ -325,6 +325,7 @@ class Playback:
         self._settle_start = 0.0
         self._last: dict[NodeId, float] = {}
         self._stopping = False
+        self._off_path: PlaybackError | None = None  # seen by observe, raised by step
         self.paused = False
         self.speed = 1.0  # of the prepared trajectory's
 
@@ -360,7 +361,16 @@ class Playback:
     # -- cycle -------------------------------------------------------------------------------
 
     def step(self, now: float) -> dict[NodeId, SetPoint]:
-        """Advance the path clock; return the set-points of all joints for this cycle."""
+        """Advance the path clock; return the set-points of all joints for this cycle.
+
+        Raises
+        ------
+        PlaybackError
+            If a feedback sample since the last step was further from its reference than
+            the path tolerance.
+        """
+        if self._off_path is not None:
+            raise self._off_path
         tau = self._clock.advance(now)
         move = self._moves.get(self.stage)
         if move is not None and tau >= move.duration:
@@ -420,15 +430,14 @@ class Playback:
     def observe(self, node: NodeId, feedback: Feedback) -> TrackingSample | None:
         """Check a feedback sample against the path and keep it for the report.
 
+        A joint further from its reference than the path tolerance is raised by the next
+        :meth:`step`, in the same host cycle: a feedback hook does not raise, so whatever
+        runs the cycle meanwhile (a controlled stop) is not cut short by the path.
+
         Returns
         -------
         TrackingSample or None
             The sample against its references, or None if it is not this playback's.
-
-        Raises
-        ------
-        PlaybackError
-            If the joint is further from its reference than the path tolerance.
         """
         if node not in self._samples or not self._history:
             return None
@@ -439,9 +448,10 @@ class Playback:
         reference = (move if move is not None else self.trajectory).sample_joint(
             tau if move is not None else self.trajectory.duration, column)[0]
         error = feedback.position - reference
-        if abs(error) > self.tolerance:
-            raise PlaybackError(f"joint {node} is {error:+.2f} deg off its path during the "
-                                f"{stage.value} (tolerance {self.tolerance:g} deg)")
+        if abs(error) > self.tolerance and self._off_path is None:
+            self._off_path = PlaybackError(
+                f"joint {node} is {error:+.2f} deg off its path during the {stage.value} "
+                f"(tolerance {self.tolerance:g} deg)")
         self._last[node] = abs(error)
         taught = None
         if stage is Stage.ROUTE:

@@ -1,11 +1,13 @@
 """A supervisor session: drives, state machine, profile and session log on one connection.
 
 The session's lifecycle (start, close), its loop (:meth:`Session.run`: the host cycle run
-until a phase step says it is done, the drives' health watched every cycle: a fault or three
-missed heartbeats sends the supervisor to FAULT and stops the phase), E-stop and reset. The
-phases are runners over a session (``armreg_embedded.phases``), the guards' questions are
-:class:`~armreg_embedded.facts.SessionFacts`, the logging of what the cycle sees is
-:class:`~armreg_embedded.log_hooks.LogHooks`.
+until a phase step says it is done, the drives' health watched every cycle: a fault, three
+missed heartbeats or an error-passive bus sends the supervisor to FAULT, stops the phase and
+quick-stops the drives), E-stop and reset. A bus that refuses a frame or goes away sends the
+supervisor to FAULT wherever it happens, with the reason; the session still finishes its
+log. The phases are runners over a session (``armreg_embedded.phases``), the guards'
+questions are :class:`~armreg_embedded.facts.SessionFacts`, the logging of what the cycle
+sees is :class:`~armreg_embedded.log_hooks.LogHooks`.
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from armreg_embedded.connection import Connection
-from armreg_embedded.cycle import SendPolicy
+from armreg_embedded.cycle import BusFailedError, InterfaceGoneError, SendPolicy
 from armreg_embedded.drives import DriveError, DriveGroup
 from armreg_embedded.facts import SessionFacts
 from armreg_embedded.identify import JointLimits
@@ -39,7 +41,7 @@ PHASE_TIMEOUT = 3600.0
 
 
 class PhaseError(ArmregError, RuntimeError):
-    """A phase stopped before its end (drive fault, missed heartbeats, E-stop)."""
+    """A phase stopped before its end (drive fault, missed heartbeats, bad bus, E-stop)."""
 
 
 @dataclass(frozen=True)
@@ -105,6 +107,8 @@ class Session:
         self.drives = DriveGroup(connection, host_state=lambda: int(self.supervisor.state))
         self.hooks = LogHooks(self.log, self.drives.cycle, lambda text: self.say(text))
         self.supervisor = Supervisor(self.facts, self.clock.now, self.hooks.state_change)
+        self._bus_failure: str | None = None  # the last one reported
+        self.drives.cycle.subscribe_failures(self._on_bus_failure)
         self.verified_gains: set[NodeId] = set()
         self.limits: dict[NodeId, JointLimits] = {}
         self.routes = RouteStore(paths.routes)
@@ -148,14 +152,20 @@ class Session:
         try:
             if self.discovered and self.drives.health_problem() is None:
                 self.drives.bring_to(self.drives.nodes, PowerState.DISABLED)
-        except DriveError as exc:
+        except (DriveError, BusFailedError) as exc:
             self.note("warning", f"could not disable the drives: {exc}")
         self.hooks.cancel()
         return self.log.close()
 
     def _note_rejections(self) -> None:
-        """Log the frames either side refused during the session (bad CRC, counter, …)."""
-        rejected = self.drives.cycle.rejected
+        """Log the frames either side refused during the session (bad CRC, counter, …).
+
+        And the error frames the bus reported.
+        """
+        cycle = self.drives.cycle
+        if cycle.error_frames:
+            self.note("warning", f"the bus reported {cycle.error_frames} error frame(s)")
+        rejected = cycle.rejected
         by_drive = {n: c.rejected_by_drive for n, c in self.drives.clients.items()
                     if c.rejected_by_drive}
         if rejected:
@@ -234,7 +244,11 @@ class Session:
         Raises
         ------
         PhaseError
-            When the drives become unhealthy; the supervisor is then in FAULT.
+            When the drives or their bus become unhealthy (the supervisor is then in FAULT
+            and the drives quick-stopped), or on an E-stop.
+        BusFailedError
+            When the bus refuses a frame or goes away (the supervisor is then in FAULT and
+            the drives quick-stopped as far as the bus lets the host).
         """
         cycle = self.drives.cycle
 
@@ -251,15 +265,43 @@ class Session:
         cycle.policy = policy
         try:
             self.drives.run_until(decide, timeout, f"{self.supervisor.state.name} to finish")
+        except (PhaseError, BusFailedError):
+            # In FAULT the drives still enabled would hold the last set-point of a path cut
+            # short, stopping as hard as their loops push: quick-stopped, they brake and then
+            # hold. (In ESTOP they stop on their own.)
+            if self.supervisor.state is SupervisorState.FAULT:
+                self.stop_moving()
+            raise
         finally:
             cycle.stop_commanding()
             cycle.policy = SendPolicy.ON_CHANGE
+
+    def stop_moving(self) -> None:
+        """Quick-stop the enabled drives as far as the bus lets the host; never raises for it.
+
+        A drive the stop does not reach holds its last set-point (which no longer moves), or
+        its watchdog stops it once no valid frame reaches it any more.
+        """
+        try:
+            unconfirmed = self.drives.quick_stop()
+        except InterfaceGoneError as failure:
+            self.note("error", f"controlled stop cut short ({failure}): the drives' "
+                               f"watchdogs stop them")
+            return
+        if unconfirmed:
+            self.note("error", f"drive(s) {unconfirmed} did not confirm the quick stop: "
+                               f"each holds its last set-point, or its watchdog stops it")
 
     def idle(self, until: Callable[[], bool], timeout: float = PHASE_TIMEOUT) -> None:
         """Run the host cycle between phases until ``until()`` (or the timeout).
 
         Heartbeats and feedback go on. In IDLE the drives' health is watched as during a
         phase: a fault or a lost drive takes the supervisor to FAULT (E-stop to ESTOP).
+
+        Raises
+        ------
+        BusFailedError
+            When the bus refuses a frame or goes away (the supervisor is then in FAULT).
         """
         def decide(now: Seconds) -> bool:
             self.take_estop()
@@ -270,6 +312,16 @@ class Session:
             return until()
 
         self.drives.run_until(decide, timeout, None)
+
+    def _on_bus_failure(self, failure: BusFailedError) -> None:
+        """Take the supervisor to FAULT for a bus failure, once for each reason, and say so."""
+        reason = str(failure)
+        if reason == self._bus_failure:
+            return  # the same failure met again (the stop's, the close's frames)
+        self._bus_failure = reason
+        if self.supervisor.state is not SupervisorState.ESTOP:  # an E-stop outranks it
+            self.supervisor.fault(reason)
+        self.note("error", f"{reason}: stopping")
 
     def _react(self, problem: str) -> None:
         """Take the supervisor to ESTOP (an E-stop seen by a drive) or FAULT."""

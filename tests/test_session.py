@@ -172,7 +172,9 @@ def test_drive_lost_mid_identification_faults_and_keeps_the_profile(
         assert s.state is SupervisorState.FAULT
         assert "drive 2 missed 3 heartbeats" in s.supervisor.history[-1].reason
         # Three status periods (50 ms) after the drive fell silent, and not much later.
-        assert connection.clock.now() - pull_at < 0.2
+        assert s.supervisor.history[-1].time - pull_at < 0.2
+        # The phase ends once the other joints are quick-stopped.
+        assert [rack.drives[i].state.name for i in (0, 2)] == ["QUICK_STOP", "QUICK_STOP"]
     assert (tmp_path / "profile.json").read_bytes() == before
 
 

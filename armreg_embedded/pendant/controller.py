@@ -34,7 +34,6 @@ from armreg_embedded.supervisor import SupervisorState
 from armreg_embedded.teach import Jogger
 from dbc import protocol
 from dbc.errors import ArmregError
-from dbc.protocol import DriveCommand
 from dbc.typechecking import NodeId, Seconds
 
 #: How often the worker publishes a new view, s of wall time.
@@ -254,7 +253,6 @@ class PendantController:
         self._jog: _PendantJog | None = None
         self._teach_stop = False
         self._frames: collections.deque[tuple[float, int]] = collections.deque()
-        self._bus_errors = 0
         self._traces: dict[NodeId, collections.deque[tuple[float, float, float]]] = {}
         self._last_view = 0.0
         self._data = Path()
@@ -496,12 +494,7 @@ class PendantController:
 
     def _safe_stop(self, session: Session) -> None:
         """Quick-stop every enabled drive before the session disables them."""
-        moving = [n for n, c in session.drives.clients.items()
-                  if c.state is protocol.PowerState.ENABLED]
-        for node in moving:
-            session.drives.command(node, DriveCommand.QUICK_STOP)
-        if moving:
-            session.drives.run_for(0.3)
+        session.stop_moving()
         session.note("info", "pendant closed: drives stopped")
 
     def _say(self, text: str) -> None:
@@ -610,8 +603,6 @@ class PendantController:
 
     def _count_frame(self, msg: can.Message, tx: bool) -> None:
         self._frames.append((msg.timestamp, protocol.frame_bits(msg.dlc)))
-        if msg.is_error_frame:
-            self._bus_errors += 1
 
     def _trace(self, node: NodeId, feedback: Feedback) -> None:
         trace = self._traces[node]
@@ -637,6 +628,7 @@ class PendantController:
             return
         now = session.clock.now()
         history = session.supervisor.history
+        cycle = session.drives.cycle
         for change in history[self._seen_changes:]:
             if change.dest in (SupervisorState.FAULT, SupervisorState.ESTOP):
                 self._fault = f"{change.dest.name}: {change.reason}"
@@ -645,7 +637,7 @@ class PendantController:
             time=now, state=session.supervisor.state,
             reason=history[-1].reason if history else "session started",
             bus=session.connection.description, load_pct=self._load(now),
-            rejected=session.drives.cycle.rejected.total(), bus_errors=self._bus_errors,
+            rejected=cycle.rejected.total(), bus_errors=cycle.error_frames,
             drives=tuple(self._rows(session, now)), traces=tuple(self._snapshots()),
             job=self._job, progress=self._progress(), override=self._override,
             route=session.route.name if session.route else None,

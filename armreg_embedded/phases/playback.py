@@ -21,7 +21,7 @@ from armreg_embedded.playback import (
 from armreg_embedded.profile import IdentifiedModel
 from armreg_embedded.route import Route
 from armreg_embedded.session_log import PLAYBACK_REPORT, TRACKING_SAMPLE
-from dbc.protocol import DriveCommand, DriveMode, PowerState
+from dbc.protocol import DriveMode, PowerState
 from dbc.typechecking import NodeId, Seconds
 
 #: Set-point weights during playback: the whole PID on the error.
@@ -126,7 +126,7 @@ class PlaybackRunner(PhaseRunner):
                 s.run(step, SendPolicy.STREAM)
             except PlaybackError as exc:
                 tracking.cancel()  # the stop must not be judged against the path
-                self._controlled_stop()
+                s.stop_moving()
                 s.supervisor.fault(str(exc))
                 s.note("error", f"{exc}: every joint stopped")
                 raise
@@ -156,13 +156,6 @@ class PlaybackRunner(PhaseRunner):
     def _feedforward_model(self, node: NodeId) -> FeedforwardModel:
         model = self._model(node)
         return FeedforwardModel(model.K, model.a, model.coulomb)
-
-    def _controlled_stop(self) -> None:
-        """Quick-stop every drive (each brakes, then holds) and wait until they have."""
-        s = self.session
-        for node in s.drives.nodes:
-            s.drives.command(node, DriveCommand.QUICK_STOP)
-        s.drives.run_for(0.3)
 
     def _restore_weights(self) -> None:
         s = self.session
