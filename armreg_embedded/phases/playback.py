@@ -126,7 +126,7 @@ class PlaybackRunner(PhaseRunner):
                 s.run(step, SendPolicy.STREAM)
             except PlaybackError as exc:
                 tracking.cancel()  # the stop must not be judged against the path
-                self._controlled_stop()
+                s.stop_moving()
                 s.supervisor.fault(str(exc))
                 s.note("error", f"{exc}: every joint stopped")
                 raise
@@ -156,11 +156,6 @@ class PlaybackRunner(PhaseRunner):
     def _feedforward_model(self, node: NodeId) -> FeedforwardModel:
         model = self._model(node)
         return FeedforwardModel(model.K, model.a, model.coulomb)
-
-    def _controlled_stop(self) -> None:
-        """Quick-stop every drive (each brakes, then holds) and wait until they have."""
-        self.session.stop_drives()
-        self.session.drives.run_for(0.3)
 
     def _restore_weights(self) -> None:
         s = self.session
