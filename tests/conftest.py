@@ -22,14 +22,18 @@ from firmware_sim.hand import HandRoute
 from firmware_sim.netns import NamespaceUnavailableError, network_namespace
 from firmware_sim.plant import IDEAL_PLANT, PlantConfig, load_plant
 
-#: The modules of the second worker; every other module runs on the first. Chosen by the
-#: modules' measured times in a fresh clone (``pytest -v --durations=0``, summed per module
-#: and worker: about 88 s each): the first worker has the log, demo, pendant-screen and
-#: browser modules; the second the session, playback, cross-process and keyed-pendant ones, and
-#: test_quality, whose mypy run takes 6 s more on a fresh clone (no mypy cache yet).
-SECOND_WORKER = frozenset({"test_session", "test_playback", "test_processes", "test_arm",
-                           "test_plant", "test_hand", "test_protocol_doc", "test_pendant",
-                           "test_quality", "test_cli"})
+#: The modules of the second worker; every other module runs on the first, but for the
+#: cross-process ones, which run on a third: they mostly wait on real time (the drives' and
+#: the host's processes take about 0.6 of a core), so the third worker fills the two
+#: others' idle share instead of lengthening either. Chosen by the modules' measured times in
+#: a fresh clone (``pytest -v --durations=0``, summed per module and worker): the first
+#: worker has the log, demo, pendant-screen and browser modules; the second the session,
+#: playback, faulty-bus, log-writer and keyed-pendant ones, and test_quality, whose mypy run
+#: takes 6 s more on a fresh clone (no mypy cache yet).
+SECOND_WORKER = frozenset({"test_session", "test_playback", "test_faulty_bus", "test_mcap_log",
+                           "test_arm", "test_plant", "test_hand", "test_protocol_doc",
+                           "test_pendant", "test_quality", "test_cli"})
+CROSS_PROCESS = frozenset({"test_processes"})
 
 
 def _unavailable(reason: str) -> None:
@@ -54,7 +58,8 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     """Put each test in its module's worker group (``--dist loadgroup``)."""
     for item in items:
         module = item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
-        group = "second" if module in SECOND_WORKER else "first"
+        group = ("processes" if module in CROSS_PROCESS
+                 else "second" if module in SECOND_WORKER else "first")
         item.add_marker(pytest.mark.xdist_group(group))
 
 
