@@ -8,7 +8,6 @@ any wait (:meth:`DriveGroup.run_until`), and the drives' health.
 from __future__ import annotations
 
 import math
-import struct
 from collections.abc import Callable, Iterable
 
 from armreg_embedded.connection import Connection
@@ -22,6 +21,7 @@ from dbc.protocol import (
     ParamError,
     ParamOperation,
     PowerState,
+    as_float32,
 )
 from dbc.timing import period
 from dbc.typechecking import NodeId, Seconds
@@ -52,11 +52,6 @@ def param_id(name: str) -> int:
         return _PARAM_IDS[name]
     except KeyError:
         raise DriveError(f"no drive parameter {name!r}") from None
-
-
-def as_float32(value: float) -> float:
-    """Return a value as the drive stores it (IEEE-754 single precision)."""
-    return float(struct.unpack("<f", struct.pack("<f", value))[0])
 
 
 class DriveGroup:

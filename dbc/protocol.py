@@ -448,6 +448,11 @@ def value_table(kind: str, signal: str) -> dict[int, str]:
     return {int(v): str(name) for v, name in choices.items()}
 
 
+def as_float32(value: float) -> float:
+    """Return a value as a float signal carries it (IEEE-754 single precision)."""
+    return float(_F32.unpack(_F32.pack(value))[0])
+
+
 def within_range(kind: str, signal: str, value: float) -> float:
     """Return a value clamped to the range its DBC signal can carry."""
     lo, hi = _kind_info(kind).ranges[signal]

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dbc.parameters import ParameterSpec, parameter_table
-from dbc.protocol import ParamError, PowerState
+from dbc.protocol import ParamError, PowerState, as_float32
 from firmware_sim.plant import DriveJoint
 
 
@@ -59,7 +59,10 @@ class ParameterTable:
             return ParamError.READ_ONLY
         if state in spec.locked_in:
             return ParamError.WRONG_STATE
-        if not spec.minimum <= value <= spec.maximum or not self._consistent(name, value):
+        # The value came as a float32: a bound it cannot hold exactly (0.01, 0.1) is compared as
+        # a float32 would carry it, or a host writing the documented bound itself is refused.
+        if (not as_float32(spec.minimum) <= value <= as_float32(spec.maximum)
+                or not self._consistent(name, value)):
             return ParamError.OUT_OF_RANGE
         self.values[name] = value
         return ParamError.OK

@@ -6,7 +6,7 @@ import pytest
 
 from dbc import protocol
 from dbc.parameters import PARAMETERS, parameter_table
-from dbc.protocol import ParamError, PowerState, ProtocolError
+from dbc.protocol import ParamError, PowerState, ProtocolError, as_float32
 from dbc.timing import period
 from firmware_sim.parameters import ParameterTable
 from firmware_sim.plant import load_plant
@@ -36,3 +36,6 @@ def test_the_firmware_accepts_exactly_the_shared_range() -> None:
         ParamError.OUT_OF_RANGE
     assert spec.clamp(1e6) == spec.maximum and spec.clamp(-1.0) == spec.minimum
     assert table.write("stop_gain", spec.clamp(1e6), PowerState.READY) is ParamError.OK
+    # A frame carries float32: the minimum 0.01 arrives as 0.0099999998, and is still taken.
+    assert table.write("stop_gain", as_float32(spec.clamp(-1.0)), PowerState.READY) is \
+        ParamError.OK
