@@ -201,6 +201,11 @@ class DriveFirmware:
         if target is PowerState.DISABLED and self.state is PowerState.FAULT:
             self.fault = FaultCode.NONE
             self._checker.resync()
+        if target not in _ACTIVE:
+            # The stage switches off with the command, not at the next tick: a drive told to
+            # shut down drives nothing meanwhile, whatever voltage limit it is then given.
+            self.output_volts = 0.0
+            self.saturated = False
         self.state = target
 
     def _enter_fault_reaction(self, fault: FaultCode, now: float) -> None:
