@@ -36,6 +36,9 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
         group = "second" if module in SECOND_WORKER else "first"
         item.add_marker(pytest.mark.xdist_group(group))
 
+#: Every CAN ID of the DBC: a receiver listening to these checks every frame of the protocol.
+DBC_IDS = frozenset(m.frame_id for m in protocol.database().messages)
+
 
 @dataclass
 class BareHost:
@@ -122,6 +125,14 @@ def true_models(plant: PlantConfig) -> dict[int, tuple[float, float, float]]:
     arm = MujocoArm(plant, REPRESENTATIVE_POSE_DEG)
     return {c.node_id: (m.K, m.a, c.coulomb_nm / c.torque_per_volt)
             for c, m in zip(arm.configs, arm.linearise(REPRESENTATIVE_POSE_DEG), strict=True)}
+
+
+def kind_and_node(name: str) -> tuple[str, int | None]:
+    """Return the kind and node id of a DBC message name (``DRIVE2_SETPOINT``: SETPOINT, 2)."""
+    if name.startswith("DRIVE"):
+        head, kind = name.split("_", 1)
+        return kind, int(head[5:])
+    return name, None
 
 
 def load_tool(path: Path) -> ModuleType:

@@ -18,8 +18,7 @@ from dbc.protocol import (
     Rejection,
     RejectReason,
 )
-
-ALL_IDS = frozenset(m.frame_id for m in protocol.database().messages)
+from tests.conftest import DBC_IDS, kind_and_node
 
 
 def _random_values(message_name: str, rng: random.Random) -> dict[str, float]:
@@ -40,18 +39,11 @@ def _random_values(message_name: str, rng: random.Random) -> dict[str, float]:
     return values
 
 
-def _kind_node(name: str) -> tuple[str, int | None]:
-    if name.startswith("DRIVE"):
-        head, kind = name.split("_", 1)
-        return kind, int(head[5:])
-    return name, None
-
-
 @pytest.mark.parametrize("name", [m.name for m in protocol.database().messages])
 def test_every_message_round_trips(name: str) -> None:
     rng = random.Random(name)
-    kind, node = _kind_node(name)
-    builder, checker = FrameBuilder(), FrameChecker(ALL_IDS)
+    kind, node = kind_and_node(name)
+    builder, checker = FrameBuilder(), FrameChecker(DBC_IDS)
     for _ in range(20):
         values = _random_values(name, rng)
         result = checker.check(builder.build(kind, node, **values))
@@ -74,7 +66,7 @@ def test_counter_advances_and_crc_covers_the_id() -> None:
     setpoint = FrameBuilder().build("SETPOINT", 1, position=1.0, velocity=0.0, voltage=0.0)
     moved = can.Message(arbitration_id=protocol.frame_id("SETPOINT", 2), data=setpoint.data,
                         is_extended_id=False)
-    result = FrameChecker(ALL_IDS).check(moved)
+    result = FrameChecker(DBC_IDS).check(moved)
     assert isinstance(result, Rejection) and result.reason is RejectReason.BAD_CRC
 
 
@@ -83,7 +75,7 @@ def _setpoint(builder: FrameBuilder, position: float = 1.0) -> can.Message:
 
 
 def test_hostile_frames_are_rejected_with_their_reason() -> None:
-    builder, checker = FrameBuilder(), FrameChecker(ALL_IDS)
+    builder, checker = FrameBuilder(), FrameChecker(DBC_IDS)
     good = _setpoint(builder)
     assert isinstance(checker.check(good), Frame)
 
@@ -121,14 +113,14 @@ def test_unknown_command_value_is_rejected() -> None:
     msg = builder.build("COMMAND", 1, command=0, mode=0)
     msg.data[0] = 0x77
     msg.data[7] = protocol._crc(msg.arbitration_id, msg.data, 7)
-    result = FrameChecker(ALL_IDS).check(msg)
+    result = FrameChecker(DBC_IDS).check(msg)
     assert isinstance(result, Rejection) and result.reason is RejectReason.UNKNOWN_CHOICE
 
 
 def test_random_garbage_never_raises() -> None:
     rng = random.Random(7)
-    checker = FrameChecker(ALL_IDS)
-    ids = [*sorted(ALL_IDS), 0x7FF, 0x123]
+    checker = FrameChecker(DBC_IDS)
+    ids = [*sorted(DBC_IDS), 0x7FF, 0x123]
     for _ in range(3000):
         dlc = rng.randint(0, 8)
         msg = can.Message(arbitration_id=rng.choice(ids), is_extended_id=False,
@@ -203,7 +195,7 @@ def test_crc_table_equals_crccheck() -> None:
 def test_fast_build_equals_cantools_with_the_counter_and_crc(name: str) -> None:
     from crccheck.crc import Crc8SaeJ1850
     message = protocol.database().get_message_by_name(name)
-    kind, node = _kind_node(name)
+    kind, node = kind_and_node(name)
     builder = FrameBuilder()
     rng = random.Random(name + "build")
     signal_names = {s.name for s in message.signals}
