@@ -15,7 +15,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -80,8 +80,9 @@ class Process:
         return code
 
     def report(self) -> str:
-        stderr = self.popen.stderr.read() if self.popen.poll() is not None and \
-            self.popen.stderr else ""
+        """Return what the process printed (its stderr once it has ended)."""
+        ended = self.popen.poll() is not None and self.popen.stderr is not None
+        stderr = self.popen.stderr.read() if ended and self.popen.stderr else ""
         return "stdout:\n" + "\n".join(line for _, line in self.lines) + f"\nstderr:\n{stderr}"
 
 
@@ -142,7 +143,8 @@ class Truth:
     def series(self, index: int, key: str) -> np.ndarray:
         return np.array([joints[index][key] for joints in self.joints])
 
-    def first_after(self, t_ns: int, index: int, holds: Any) -> int:
+    def first_after(self, t_ns: int, index: int,
+                    holds: Callable[[dict[str, Any]], bool]) -> int:
         """Return the time of the first sample after ``t_ns`` where ``holds(joint)``."""
         for stamp, joints in zip(self.t_ns, self.joints, strict=True):
             if stamp > t_ns and holds(joints[index]):
