@@ -11,20 +11,23 @@ import subprocess
 import sys
 import threading
 import time
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import can
 import fastjsonschema  # type: ignore[import-untyped]
 import jsonschema  # type: ignore[import-untyped]
+import lz4.frame
 import numpy as np
 import pytest
+import zstandard
 from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Chunk, Message
-from mcap.stream_reader import breakup_chunk
+from mcap.records import Chunk, ChunkIndex, Message
 
 from armreg_embedded import __version__, cli
 from armreg_embedded.identify import paper_plan
@@ -92,6 +95,13 @@ def other_log(session_log: SessionRun, tmp_path_factory: pytest.TempPathFactory)
     return session.log.path
 
 
+@pytest.fixture(scope="module")
+def report(session_log: SessionRun, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The session's report, written once (nine figures): its page."""
+    with SessionLogFile(session_log.path) as opened:
+        return write_report(opened, tmp_path_factory.mktemp("report"))
+
+
 @pytest.fixture
 def log(session_log: SessionRun) -> Iterator[SessionLogFile]:
     with SessionLogFile(session_log.path) as opened:
@@ -154,18 +164,20 @@ def test_joint_states_are_the_feedback_frames_decoded_again(session_log: Session
             frames[(feedback_ids[frame["id"]], message.publish_time)] = frame
     states = _messages(session_log.path, ["/joint/1/state", "/joint/2/state", "/joint/3/state"])
     assert len(states) == len(frames)
+    logged, expected, errors = [], [], []
     for _, _, message in states:
         state = json.loads(message.data)
         frame = frames[(state["node_id"], message.log_time)]
-        decoded = dict(db.decode_message(frame["id"], bytes(frame["data"]),
-                                         decode_choices=False))
-        assert state["position_deg"] == pytest.approx(decoded["position"], abs=1e-9)
-        assert state["velocity_dps"] == pytest.approx(decoded["velocity"], abs=1e-9)
-        assert state["voltage"] == pytest.approx(decoded["voltage"], abs=1e-9)
-        assert state["saturated"] == bool(decoded["saturated"])
+        decoded = db.decode_message(frame["id"], bytes(frame["data"]), decode_choices=False)
+        logged.append([state["position_deg"], state["velocity_dps"], state["voltage"],
+                       float(state["saturated"])])
+        expected.append([decoded["position"], decoded["velocity"], decoded["voltage"],
+                         float(decoded["saturated"])])
         if state["setpoint_deg"] is not None:
-            assert state["error_deg"] == pytest.approx(
-                state["setpoint_deg"] - state["position_deg"], abs=1e-9)
+            errors.append((state["error_deg"], state["setpoint_deg"] - state["position_deg"]))
+    np.testing.assert_allclose(logged, expected, rtol=0.0, atol=1e-9)
+    assert errors
+    np.testing.assert_allclose(*zip(*errors, strict=True), rtol=0.0, atol=1e-9)
 
 
 # -- info, report, compare ---------------------------------------------------------------------
@@ -198,7 +210,7 @@ def test_info_reads_the_simulators_ground_truth_log(tmp_path: Path) -> None:
 
 
 def test_report_tracking_is_recomputed_from_the_logged_samples(
-        log: SessionLogFile, session_log: SessionRun, tmp_path: Path) -> None:
+        log: SessionLogFile, session_log: SessionRun, report: Path) -> None:
     """The playback RMS in the log and the report equals a recomputation from the log.
 
     ``/playback/tracking`` holds every feedback sample of the playback with the reference the
@@ -221,7 +233,7 @@ def test_report_tracking_is_recomputed_from_the_logged_samples(
                                                                    rel=1e-9)
     for logged, computed in zip(reports[0]["joints"], session_log.playback.joints, strict=True):
         assert logged == dataclasses.asdict(computed)
-    text = write_report(log, tmp_path).read_text(encoding="utf-8")
+    text = report.read_text(encoding="utf-8")
     rows = [line.split() for line in text.splitlines() if "with feed-forward" in line
             and line.split()[-1] in ("0.81", "0.92", "0.34")]
     assert [[float(v) for v in row[-6:-1]] for row in rows] == [
@@ -230,13 +242,11 @@ def test_report_tracking_is_recomputed_from_the_logged_samples(
         for j in reports[0]["joints"]]
 
 
-def test_report_writes_the_figures_and_a_page_linking_them(log: SessionLogFile,
-                                                           tmp_path: Path) -> None:
-    page = write_report(log, tmp_path / "report")
-    text = page.read_text(encoding="utf-8")
+def test_report_writes_the_figures_and_a_page_linking_them(report: Path) -> None:
+    text = report.read_text(encoding="utf-8")
     for kind in ("identify", "model", "playback"):
         for node in (1, 2, 3):
-            figure = tmp_path / "report" / f"{kind}_joint{node}.png"
+            figure = report.parent / f"{kind}_joint{node}.png"
             assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
             assert figure.stat().st_size > 20_000
             assert f"]({figure.name})" in text
@@ -314,26 +324,46 @@ def test_candump_export_reads_back_frame_for_frame(session_log: SessionRun, tmp_
 # -- salvage -----------------------------------------------------------------------------------
 
 
+def _chunk_messages(stream: BinaryIO, index: ChunkIndex) -> int:
+    """Count the Message records of one chunk, its CRC checked: a walk over record headers.
+
+    The test's own count, independent of both our reader and the salvage: mcap's reader
+    builds an object per record, a hundred times what counting them costs.
+    """
+    stream.seek(index.chunk_start_offset + 9)
+    chunk = Chunk.read(ReadDataStream(stream))
+    data = {"zstd": lambda b: zstandard.ZstdDecompressor().decompress(
+                b, max_output_size=chunk.uncompressed_size),
+            "lz4": lz4.frame.decompress, "": bytes}[chunk.compression](chunk.data)
+    assert zlib.crc32(data) == chunk.uncompressed_crc, "chunk CRC"
+    count = position = 0
+    while position < len(data):
+        opcode, length = data[position], int.from_bytes(data[position + 1:position + 9], "little")
+        count += opcode == Opcode.MESSAGE
+        position += 9 + length
+    assert position == len(data), "a chunk's records fill it exactly"
+    return count
+
+
 def _chunks_before(path: Path, cut: int) -> tuple[int, int, int]:
     """Messages in the chunks, metadata and attachments that end at or before a byte offset."""
     with open(path, "rb") as stream:
         summary = make_reader(stream).get_summary()
         assert summary is not None
-        messages = 0
-        for index in summary.chunk_indexes:
-            if index.chunk_start_offset + index.chunk_length <= cut:
-                stream.seek(index.chunk_start_offset + 9)
-                chunk = Chunk.read(ReadDataStream(stream))
-                messages += sum(isinstance(r, Message) for r in breakup_chunk(chunk))
+        messages = sum(_chunk_messages(stream, index) for index in summary.chunk_indexes
+                       if index.chunk_start_offset + index.chunk_length <= cut)
     metadata = sum(i.offset + i.length <= cut for i in summary.metadata_indexes)
     attachments = sum(i.offset + i.length <= cut for i in summary.attachment_indexes)
     return messages, metadata, attachments
 
 
 def _contents(path: Path) -> tuple[int, int, int]:
+    """Messages (every chunk's CRC checked), metadata and attachments a log holds."""
     with open(path, "rb") as stream:
         reader = make_reader(stream, validate_crcs=True)
-        return (sum(1 for _ in reader.iter_messages(log_time_order=False)),
+        summary = reader.get_summary()
+        assert summary is not None
+        return (sum(_chunk_messages(stream, index) for index in summary.chunk_indexes),
                 sum(1 for _ in reader.iter_metadata()), sum(1 for _ in reader.iter_attachments()))
 
 
@@ -501,7 +531,8 @@ def test_cli_info_report_export_compare(session_log: SessionRun, other_log: Path
     path = str(session_log.path)
     assert cli.main(["log", "info", path]) == 0
     assert "phases" in capsys.readouterr().out
-    assert cli.main(["log", "report", path, "--out", str(tmp_path / "report")]) == 0
+    # The report of the shorter log (three figures): the full one is tested above.
+    assert cli.main(["log", "report", str(other_log), "--out", str(tmp_path / "report")]) == 0
     assert (tmp_path / "report" / "report.md").exists()
     assert cli.main(["log", "export", path, "--candump", str(tmp_path / "a.log")]) == 0
     assert cli.main(["log", "compare", path, str(other_log)]) == 0

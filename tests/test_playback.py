@@ -187,8 +187,9 @@ def test_other_arms_are_identified_and_play_a_taught_weld_seam_within_a_tenth_of
     with open_embedded(plant_file, WELD_SEAM) as connection, \
             Session(connection, DataPaths.under(tmp_path)) as session:
         session.start()
-        # Three of the paper's amplitudes: test_session runs the full plan on the default arm.
-        plans = [replace(p, p_gain=g, steps_deg=(10.0, 30.0, 50.0))
+        # Two of the paper's amplitudes, the fewest whose spread bounds the fit's uncertainty
+        # (the phase refuses one step): test_session runs the full plan on the default arm.
+        plans = [replace(p, p_gain=g, steps_deg=(10.0, 30.0))
                  for p, g in zip(paper_plan((1, 2, 3)), PLANT_P_GAINS[name], strict=True)]
         fits = IdentifyRunner(session).run(plans)
         for joint in load_plant(plant_file).joints:

@@ -30,7 +30,7 @@ SIGNALS: dict[str, dict[str, float]] = {
     "FEEDBACK": {"position": 12.34567, "velocity": 1.5, "voltage": 0.75, "saturated": 0,
                  "at_limit": 0},
     "STATUS": {"power_state": 2, "mode": 1, "fault_code": 0, "rejected_frames": 0,
-               "last_reject": 0},
+               "last_reject": 0, "following": 1},
 }
 
 
