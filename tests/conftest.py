@@ -62,6 +62,11 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
                  else "second" if module in SECOND_WORKER else "first")
         item.add_marker(pytest.mark.xdist_group(group))
 
+#: The painting pass's first stroke (4.5 s: the base 80 deg at up to 60 deg/s, the shoulder's
+#: step, the wrist counter-rotating, from the same start pose), for tests of what a session
+#: does rather than of the whole pass: a third of the built-in pass's time and log.
+ONE_STROKE = Path(__file__).parent / "data" / "hand" / "one_stroke.csv"
+
 #: Every CAN ID of the DBC: a receiver listening to these checks every frame of the protocol.
 DBC_IDS = frozenset(m.frame_id for m in protocol.database().messages)
 

@@ -12,6 +12,7 @@ import pytest
 
 from armreg_embedded.cli import main
 from armreg_embedded.report import PAPER_EQ8_MODELS, PAPER_TABLE2_RMS
+from tests.conftest import ONE_STROKE
 
 
 @dataclass
@@ -28,12 +29,13 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> Demo:
     lines: list[str] = []
     capture.setattr("builtins.print", lambda *a, **k: lines.append(" ".join(map(str, a))))
     try:
-        # One of the paper's ten step amplitudes, its representative 30 deg: the whole demo
-        # as shipped, on the default arm, in a third of the time (the full plan runs in
-        # test_session); the figures of the full plan are what `armreg demo` prints
-        # (docs/method.md).
+        # One of the paper's ten step amplitudes, its representative 30 deg, and the painting
+        # pass's first stroke, taught and played five times: the whole demo, on the default
+        # arm, in a third of the time (test_session identifies on more amplitudes, the
+        # pendant's test teaches the whole pass); the figures of the shipped demo are what
+        # `armreg demo` prints (docs/method.md).
         code = main(["demo", "--log-dir", str(folder), "--json", str(folder / "demo.json"),
-                     "--steps", "30"])
+                     "--steps", "30", "--hand", str(ONE_STROKE)])
     finally:
         capture.undo()
     assert code == 0

@@ -48,6 +48,7 @@ from dbc import protocol
 from firmware_sim.plant import load_plant
 from firmware_sim.rack import DriveRack
 from firmware_sim.realtime import run_realtime
+from tests.conftest import ONE_STROKE
 from tests.test_playback import WELD_SEAM, _true_profile
 from tests.test_session import PLANT_P_GAINS, PLANTS
 
@@ -65,11 +66,12 @@ class SessionRun:
 
 @pytest.fixture(scope="module")
 def session_log(tmp_path_factory: pytest.TempPathFactory) -> SessionRun:
-    """One real session on the light arm: a short identification, design, teach, playback."""
+    """One real session on the light arm: a short identification, design, one stroke taught
+    and played back."""
     root = tmp_path_factory.mktemp("session")
     plans = [dataclasses.replace(p, p_gain=gain, steps_deg=(5.0, 10.0))
              for p, gain in zip(paper_plan((1, 2, 3)), PLANT_P_GAINS["light"], strict=True)]
-    with open_embedded(PLANT) as connection, \
+    with open_embedded(PLANT, ONE_STROKE) as connection, \
             Session(connection, DataPaths.under(root)) as session:
         session.start()
         IdentifyRunner(session).run(plans)
@@ -193,7 +195,7 @@ def test_info_names_the_session_its_phases_topics_and_attachment(log: SessionLog
                       "IDLE"]
     assert "identify joints [1, 2, 3]" in text and "play back 'pass' at 100%" in text
     playback = next(p for p in phases(log) if p.state == "PLAYBACK")
-    assert 10.0 < playback.duration_s < 30.0  # the ~15 s painting pass, approach and settling
+    assert 4.5 < playback.duration_s < 10.0  # the 4.5 s stroke, approach and settling
     for topic in log.topics():
         assert any(topic.topic in line and line.rstrip().endswith(str(topic.messages))
                    for line in text.splitlines()), topic.topic
