@@ -175,9 +175,10 @@ def test_encode_json_reads_back_like_json() -> None:
 def test_a_writer_that_falls_behind_holds_up_the_caller_but_loses_nothing(
         tmp_path: Path) -> None:
     log = McapLog(tmp_path / "x.mcap", time_origin_ns=0)
-    # The writer held for 0.3 s: 10 MB of messages cannot wait in the pipe meanwhile.
+    # The writer held for 0.5 s: 10 MB of messages cannot wait in the pipe meanwhile, and
+    # the caller fills what it holds in about 0.1 s, so it waits 0.4 s (0.2 s at least).
     os.kill(log.writer_pid, signal.SIGSTOP)
-    threading.Timer(0.3, os.kill, (log.writer_pid, signal.SIGCONT)).start()
+    threading.Timer(0.5, os.kill, (log.writer_pid, signal.SIGCONT)).start()
     payloads = [{"i": i, "text": "y" * 500} for i in range(20000)]
     for i, payload in enumerate(payloads):
         log.write("/t", SCHEMA, i * 1e-3, payload)
