@@ -67,15 +67,22 @@ def _replace(old: str, new: str) -> Callable[[bytes], bytes]:
     return edit
 
 
+def _summary_records(log: bytes, opcode: Opcode) -> list[tuple[int, int]]:
+    """Return where each summary record of an opcode starts in a log, and its length."""
+    # The footer (opcode, length, summary start, summary offset start, CRC) before the magic.
+    position, end = struct.unpack_from("<QQ", log, len(log) - len(MAGIC) - 20)
+    found = []
+    while position < end:
+        kind, length = struct.unpack_from("<BQ", log, position)
+        if kind == opcode:
+            found.append((position, length))
+        position += 9 + length
+    return found
+
+
 def _summary_record(log: bytes, opcode: Opcode) -> tuple[int, int]:
     """Return where the first summary record of an opcode starts in a log, and its length."""
-    # The footer (opcode, length, summary start, summary offset start, CRC) before the magic.
-    position = struct.unpack_from("<Q", log, len(log) - len(MAGIC) - 20)[0]
-    while True:
-        found, length = struct.unpack_from("<BQ", log, position)
-        if found == opcode:
-            return position, length
-        position += 9 + length
+    return _summary_records(log, opcode)[0]
 
 
 def _claim(log: bytes, offset: int, value: int) -> bytes:
@@ -86,10 +93,15 @@ def _claim(log: bytes, offset: int, value: int) -> bytes:
 
 
 def _huge_chunk(log: bytes) -> bytes:
-    """Return a log whose chunk index claims a 4 EiB chunk (its compressed size)."""
-    start, length = _summary_record(log, Opcode.CHUNK_INDEX)
-    # The record's last fields are the compressed and the uncompressed size.
-    return _claim(log, start + 9 + length - 16, 1 << 62)
+    """Return a log whose chunk indexes each claim a 4 EiB chunk (its compressed size).
+
+    Every one: how many chunks a short session's log has depends on the writer's flushes,
+    once a wall second, and ``log info`` reads only the chunks its topics are in.
+    """
+    for start, length in _summary_records(log, Opcode.CHUNK_INDEX):
+        # The record's last fields are the compressed and the uncompressed size.
+        log = _claim(log, start + 9 + length - 16, 1 << 62)
+    return log
 
 
 def _huge_record(log: bytes) -> bytes:
