@@ -623,12 +623,14 @@ def _write_log(pipe: Connection, path: Path, profile: str, compression: str, chu
     # A real-time caller's priority is the control loop's; its log's is the next below. Not
     # lower: a caller whose hand-over finds the pipe full waits for the writer, and a writer
     # among the machine's best-effort work would hold the control loop up behind that work
-    # (priority inversion).
+    # (priority inversion). Any other caller's writer yields to its caller.
     with contextlib.suppress(OSError):
         policy = os.sched_getscheduler(0)
         if policy in (os.SCHED_RR, os.SCHED_FIFO):
             below = max(os.sched_get_priority_min(policy), os.sched_getparam(0).sched_priority - 1)
             os.sched_setscheduler(0, policy, os.sched_param(below))
+        else:
+            os.nice(5)
     try:
         stream = open(path, "wb")  # noqa: SIM115 - closed below
         file = McapFileWriter(stream, profile, "armreg", chunk_size=chunk_size,
