@@ -111,7 +111,9 @@ def cycle(tmp_path_factory: pytest.TempPathFactory) -> Cycle:
                 seen.progress_seen.append(progress)
 
     async def drive() -> None:
-        async with app.run_test(size=(100, 30)) as pilot:
+        # At the smallest screen the pendant is made for: the whole cycle works there, and the
+        # screen's redraws take less from the session beside them than at 100x30.
+        async with app.run_test(size=(80, 24)) as pilot:
             await until(pilot, lambda: ready(controller), "the drives")
             await press(pilot, "d")  # no models yet: refused, and the screen says why
             await pilot.pause(0.2)
