@@ -32,8 +32,9 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import Any, NamedTuple
 
+import control
 import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import brentq
@@ -50,9 +51,6 @@ from dbc.drive_law import (
 )
 from dbc.errors import ArmregError
 from dbc.joint_equation import JointEquation
-
-if TYPE_CHECKING:
-    import control
 
 Array = NDArray[np.floating[Any]]
 
@@ -264,7 +262,6 @@ class _Sampled(NamedTuple):
 
 def _sample_plant(gain: float, a: float, loop_hz: float) -> _Sampled:
     """Sample the plant as the drive sees it, with python-control's zero-order hold."""
-    import control  # with matplotlib's pyplot 0.6 s: imported only where used
     dt = 1.0 / loop_hz
     plant = control.c2d(control.tf([gain], [1.0, a, 0.0]), dt, "zoh")
     num = np.asarray(plant.num[0][0], dtype=float)
@@ -317,7 +314,6 @@ def _close_loop(plant: _Sampled, gains: PidGains) -> _Loop:
 
 def _step_info(system: control.TransferFunction, horizon_s: float) -> dict[str, float]:
     """python-control step figures over a fixed horizon, 2 % settling band."""
-    import control  # with matplotlib's pyplot 0.6 s: imported only where used
     times = np.arange(0.0, horizon_s, system.dt)
     return dict(control.step_info(system, timepts=times, SettlingTimeThreshold=0.02))
 
@@ -330,7 +326,6 @@ def _horizon_s(poles_s: Array) -> float:
 
 def _margins(loop: control.TransferFunction) -> tuple[float, float, float, float]:
     """Upper gain margin [dB], phase margin [deg], its crossover [rad/s], delay margin [s]."""
-    import control  # with matplotlib's pyplot 0.6 s: imported only where used
     with warnings.catch_warnings():  # python-control notes its fallback to the frd method
         warnings.simplefilter("ignore", UserWarning)
         gm, pm, _, _, wgc, _ = control.stability_margins(loop, returnall=True)
@@ -374,7 +369,6 @@ def verify_pid(
 
 def _verify(plant: _Sampled, gains: PidGains, spec: DesignSpec, quantum_deg: float) -> Verification:
     """Verify gains on the sampled plant; see ``verify_pid``."""
-    import control  # with matplotlib's pyplot 0.6 s: imported only where used
     dt = plant.dt
     closed = _close_loop(plant, gains)
     reference = control.tf(*closed.reference, dt)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
+import control
 import numpy as np
 from numpy.typing import NDArray
 from scipy.integrate import cumulative_trapezoid
@@ -15,9 +15,6 @@ from scipy.optimize import brentq, least_squares
 from dbc.drive_law import DEFAULT_LOOP_HZ, p_output, proportional
 from dbc.errors import ArmregError
 from dbc.joint_equation import JointEquation, friction_direction, zoh_coefficients
-
-if TYPE_CHECKING:
-    import control
 
 FloatArray = NDArray[np.float64]
 
@@ -119,7 +116,6 @@ class JointModel:
 
     def transfer_function(self) -> control.TransferFunction:
         """Return the linear part K/(s(s+a)) as a python-control transfer function."""
-        import control  # with matplotlib's pyplot 0.6 s: imported only where used
         return control.tf([self.K], [1.0, self.a, 0.0])
 
 

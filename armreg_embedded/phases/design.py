@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Any
 
+import control
 import numpy as np
 
 from armreg_embedded.cycle import Feedback, SetPoint, first_tick_after
@@ -67,7 +68,6 @@ class StepCheck:
     def measure(cls, node: NodeId, amplitude: float, start: float, t0: float,
                 samples: list[Feedback]) -> StepCheck:
         """Compute the figures from feedback samples of the step."""
-        import control  # with matplotlib's pyplot 0.6 s: imported only where used
         t = np.array([f.sampled - t0 for f in samples])
         y = np.array([f.position - start for f in samples])
         u = np.array([f.voltage for f in samples])
