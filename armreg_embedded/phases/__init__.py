@@ -13,6 +13,20 @@ if TYPE_CHECKING:  # the session module imports no phase; the runners only hold 
     from armreg_embedded.session import Session
 
 
+def load_all() -> None:
+    """Import every phase runner and what they report with, before the bus opens.
+
+    Once the drives follow the host, an import between two cycles (scipy's signal package
+    alone takes 0.4 s) holds the cycle up for longer than a drive's heartbeat timeout, and
+    the drives are seen as lost: whatever opens a session loads the phases first.
+    """
+    import armreg_embedded.phases.design
+    import armreg_embedded.phases.identify
+    import armreg_embedded.phases.playback
+    import armreg_embedded.phases.teach
+    import armreg_embedded.report  # noqa: F401 - loaded now, not between cycles
+
+
 class PhaseRunner:
     """A phase's runner over one session.
 

@@ -61,8 +61,11 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
 
 @contextmanager
 def open_session(args: argparse.Namespace) -> Iterator[Session]:
-    """Open the bus and a started session on it; close both afterwards."""
+    """Open the bus and a started session on it (the phases loaded first); close both."""
+    from armreg_embedded.phases import load_all
     from armreg_embedded.session import DataPaths, Session
+
+    load_all()
 
     with open_connection(BusSelection.from_args(args)) as connection:
         session = Session(connection, DataPaths.under(args.data, args.log_dir), print)
