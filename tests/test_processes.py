@@ -197,15 +197,20 @@ def test_the_pipeline_across_processes_with_a_second_master_and_a_killed_host(
     windows = []
     for path in logs:
         with SessionLogFile(path) as log:
-            windows += [(p.start, p.end) for p in phases(log) if p.state != "IDLE"]
+            moving = [(p.start, p.end) for p in phases(log) if p.state != "IDLE"]
+            # After its last phase a session closes, which disables the drives: what the
+            # command prints first takes its time on a loaded machine.
+            windows += [*moving, (moving[-1][1], log.end)] if moving else []
     # A drive enables on the phase's command (after the state change is logged) and is
-    # disabled by the session's close, up to the last status period after the phase ends.
+    # disabled by the session's close, up to a status period after its last message.
     slack = int((period("STATUS", 1) + 0.05) * 1e9)
     before_kill = truth.t_ns < kill_ns
     for index in range(3):
         enabled = truth.series(index, "power_state") == "ENABLED"
         for stamp in truth.t_ns[enabled & before_kill]:
-            assert any(start <= stamp <= end + slack for start, end in windows), stamp
+            assert any(start <= stamp <= end + slack for start, end in windows), (
+                f"joint {index + 1} enabled at {stamp}, nearest host window "
+                f"{min(windows, key=lambda w: min(abs(stamp - w[0]), abs(stamp - w[1])))}")
     with SessionLogFile(logs[-2]) as playback:
         for index, joint in enumerate(plant.joints):
             logged = list(playback.messages([f"/joint/{joint.node_id}/state"]))
