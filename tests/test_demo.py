@@ -29,13 +29,15 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> Demo:
     lines: list[str] = []
     capture.setattr("builtins.print", lambda *a, **k: lines.append(" ".join(map(str, a))))
     try:
-        # One of the paper's ten step amplitudes, its representative 30 deg, and the painting
-        # pass's first stroke, taught and played five times: the whole demo, on the default
-        # arm, in a third of the time (test_session identifies on more amplitudes, the
-        # pendant's test teaches the whole pass); the figures of the shipped demo are what
-        # `armreg demo` prints (docs/method.md).
+        # One of the paper's ten step amplitudes, its representative 30 deg, under P gains
+        # about three times the paper's (each step settles in under two seconds, not five),
+        # and the painting pass's first stroke, taught and played five times: the whole demo,
+        # on the default arm, in a seventh of its time (test_session identifies as the paper
+        # does, the pendant's test teaches the whole pass); the figures of the shipped demo
+        # are what `armreg demo` prints (docs/method.md).
         code = main(["demo", "--log-dir", str(folder), "--json", str(folder / "demo.json"),
-                     "--steps", "30", "--hand", str(ONE_STROKE)])
+                     "--steps", "30", "--p-gain", "1=0.2,2=0.1,3=0.3",
+                     "--hand", str(ONE_STROKE)])
     finally:
         capture.undo()
     assert code == 0

@@ -27,14 +27,17 @@ from armreg_embedded.supervisor import SupervisorState
 from dbc import protocol
 from dbc.protocol import FaultCode, PowerState
 
-#: One step size: the pendant's keys, not the identification's accuracy, are under test.
+#: One step size, under P gains about three times the paper's (a step settles in under two
+#: seconds, not five): the pendant's keys, not the identification's accuracy, are under test.
 STEPS = (10.0,)
+P_GAINS = {1: 0.2, 2: 0.1, 3: 0.3}
 
 ESTOP_ID = protocol.frame_id("ESTOP")
 
 
 def plans(nodes: tuple[int, ...]) -> tuple[JointPlan, ...]:
-    return tuple(replace(p, steps_deg=STEPS) for p in paper_plan(nodes))
+    return tuple(replace(p, steps_deg=STEPS, p_gain=P_GAINS[p.node_id])
+                 for p in paper_plan(nodes))
 
 
 def pendant(root: Path) -> tuple[PendantApp, PendantController, Callable[[], None]]:
