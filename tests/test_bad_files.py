@@ -95,8 +95,7 @@ def _claim(log: bytes, offset: int, value: int) -> bytes:
 def _huge_chunk(log: bytes) -> bytes:
     """Return a log whose chunk indexes each claim a 4 EiB chunk (its compressed size).
 
-    Every one: how many chunks a short session's log has depends on the writer's flushes,
-    once a wall second, and ``log info`` reads only the chunks its topics are in.
+    Every one, however many chunks the writer's flushes (one a wall second) made.
     """
     for start, length in _summary_records(log, Opcode.CHUNK_INDEX):
         # The record's last fields are the compressed and the uncompressed size.
