@@ -7,8 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from firmware_sim.hand import Hand, HandRoute, HandRouteError
+from firmware_sim.hand import Hand, HandRoute, HandRouteError, painting_pass
 from firmware_sim.plant import IDEAL_PLANT, HandConfig, JointConfig, JointPhysics, load_plant
+from tests.conftest import ONE_STROKE
 
 DT = 1e-3  # the drives' 1 kHz loop
 
@@ -39,6 +40,17 @@ def test_route_interpolates_linearly_and_holds_at_the_ends() -> None:
 
 
 GOOD_ROWS = ["t,j1,j2,j3", "0.0,0,0,0", "0.5,1,2,3", "1.0,2,4,6"]
+
+
+def test_one_stroke_is_the_painting_pass_until_its_second_stroke_and_then_rests() -> None:
+    # The tests' short route (tests/conftest.py ONE_STROKE): the built-in pass's first
+    # stroke and shoulder step, to the CSV's 6 decimals, up to where its second stroke starts.
+    stroke, whole = HandRoute.from_csv(ONE_STROKE), painting_pass()
+    for t in np.arange(0.0, 3.4, 0.05):
+        assert stroke.position(t) == pytest.approx(whole.position(t), abs=1e-5), t
+    assert stroke.duration == 4.5
+    assert stroke.position(3.7) == pytest.approx((40.0, 33.0, -48.0), abs=1e-9)  # at rest
+    assert stroke.velocity(4.2) == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
 
 
 @pytest.mark.parametrize(
