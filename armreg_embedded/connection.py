@@ -22,6 +22,13 @@ if TYPE_CHECKING:
 class TimeBase(Protocol):
     """The clock a session runs on: real time for real drives, virtual for the simulator."""
 
+    #: Whether time stands still while the host computes (the embedded simulator's virtual
+    #: time); otherwise the drives' watchdogs run on while it does.
+    waits_for_host: bool
+    #: The Unix time of this clock's t = 0, ns: a session log's time origin, which lines it up
+    #: with the logs of other processes (a simulator's ground truth).
+    origin_ns: int
+
     def now(self) -> float:
         """Return the current time, s."""
         ...
@@ -38,9 +45,12 @@ class TimeBase(Protocol):
 class RealTime:
     """Monotonic wall-clock time from the moment of creation."""
 
+    waits_for_host = False
+
     def __init__(self) -> None:
         self._start = time.monotonic()
-        self._epoch_start = time.time()  # python-can stamps frames in Unix time
+        self.origin_ns = time.time_ns()
+        self._epoch_start = self.origin_ns / 1e9  # python-can stamps frames in Unix time
 
     def now(self) -> float:
         """Return seconds since creation."""

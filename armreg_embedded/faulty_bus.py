@@ -275,6 +275,8 @@ class _ReleasingClock:
     def __init__(self, clock: TimeBase, bus: FaultyBus) -> None:
         self._clock = clock
         self._bus = bus
+        self.waits_for_host = clock.waits_for_host
+        self.origin_ns = clock.origin_ns
 
     def now(self) -> float:
         """Return the connection's time, s."""

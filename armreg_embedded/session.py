@@ -17,9 +17,10 @@ import datetime
 import gc
 import json
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from armreg_embedded.connection import Connection
 from armreg_embedded.cycle import BusFailedError, InterfaceGoneError, SendPolicy
@@ -38,6 +39,8 @@ from dbc.typechecking import NodeId, Seconds
 
 #: Longest a whole phase may run, s of session time.
 PHASE_TIMEOUT = 3600.0
+
+T = TypeVar("T")
 
 
 class PhaseError(ArmregError, RuntimeError):
@@ -102,7 +105,7 @@ class Session:
         self.profile = Profile.load_or_empty(paths.profile)
         for salvaged in salvage_leftovers(paths.logs, warn=say):
             say(f"salvaged the log of an interrupted session: {salvaged}")
-        self.log = SessionLog(paths.logs, connection.description)
+        self.log = SessionLog(paths.logs, connection.description, self.clock.origin_ns)
         self.log.profile(self.profile.to_json())
         self.facts = SessionFacts(self)
         self.drives = DriveGroup(connection, host_state=lambda: int(self.supervisor.state))
@@ -297,6 +300,31 @@ class Session:
         finally:
             cycle.stop_commanding()
             cycle.policy = SendPolicy.ON_CHANGE
+
+    def compute(self, work: Callable[[], T]) -> T:
+        """Return ``work()``, a fit or a design, computed while the host cycle goes on.
+
+        On a clock of its own (real drives, or a simulator in another process) the drives'
+        watchdogs trip when the host stops sending, and a fit or a design on a loaded machine
+        takes longer than their timeout: the work runs in a thread while this one cycles
+        (heartbeats, the drives' health, E-stop), as :meth:`run` does. Where time waits for the
+        host (the embedded simulator) the work runs here, and a simulated session is the same
+        from run to run.
+
+        Raises
+        ------
+        PhaseError, BusFailedError
+            As :meth:`run`; the work's result is then dropped.
+        """
+        if self.clock.waits_for_host:
+            return work()
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="armreg-compute")
+        try:
+            result = pool.submit(work)
+            self.run(lambda now: result.done())
+            return result.result()
+        finally:
+            pool.shutdown(wait=False, cancel_futures=True)
 
     def stop_moving(self) -> None:
         """Quick-stop the enabled drives as far as the bus lets the host; never raises for it.

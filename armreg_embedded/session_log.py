@@ -140,13 +140,16 @@ class SessionLog:
         Folder of the session logs.
     bus : str
         Where the host talks (for the metadata).
+    time_origin_ns : int or None
+        Unix time of session time 0, ns (the session clock's ``origin_ns``); now if None.
     """
 
-    def __init__(self, log_dir: Path, bus: str) -> None:
+    def __init__(self, log_dir: Path, bus: str, time_origin_ns: int | None = None) -> None:
         started = datetime.datetime.now(datetime.UTC)
         self.session_id = started.strftime("%Y%m%dT%H%M%S.%fZ")
         self.started = started.isoformat()
-        self.mcap = McapLog(log_dir / f"armreg-{self.session_id}.mcap", profile="armreg")
+        self.mcap = McapLog(log_dir / f"armreg-{self.session_id}.mcap",
+                            time_origin_ns=time_origin_ns, profile="armreg")
         self.mcap.metadata("armreg", {
             "session": self.session_id, "started": self.started,
             "software_version": __version__, "dbc_sha256": protocol.dbc_sha256(),

@@ -22,13 +22,17 @@ __all__ = ["EmbeddedConnection", "Linearisation", "open_embedded"]
 class _VirtualTime:
     """The simulator's virtual clock: waiting for a time runs the arm up to it.
 
-    Paced, it also keeps virtual time from running ahead of the wall clock (``--realtime``).
+    Paced, it also keeps virtual time from running ahead of the wall clock (``--realtime``);
+    either way the simulated drives wait for the host while it computes.
     """
+
+    waits_for_host = True
 
     def __init__(self, sim: EmbeddedSimulator, paced: bool) -> None:
         self._sim = sim
         self._paced = paced
         self._wall_start = time.monotonic()
+        self.origin_ns = time.time_ns()  # virtual t = 0 stands for the simulator's creation
 
     def pace(self, paced: bool) -> bool:
         """Pace to the wall clock from now on, or stop; return whether it was paced."""

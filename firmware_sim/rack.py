@@ -164,6 +164,19 @@ class TruthRecorder:
         for column, joint in zip(self.angles, joints, strict=True):
             column.append(joint.angle_deg)
 
+    def angle_range(self, index: int, start: float, end: float) -> tuple[float, float] | None:
+        """Return joint ``index``'s lowest and highest true angle at the ticks in a time, deg.
+
+        They are what its encoder read in (``start``, ``end``], s, to the count; None if no
+        tick fell there.
+        """
+        times = self.t
+        first, last = bisect.bisect_right(times, start), bisect.bisect_right(times, end)
+        if first == last:
+            return None
+        angles = self.angles[index][first:last]
+        return min(angles), max(angles)
+
     def angle_at(self, index: int, times: npt.ArrayLike) -> npt.NDArray[np.float64]:
         """Return the true angle of joint ``index`` at ``times`` [deg], linear between ticks.
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -13,7 +14,7 @@ import can
 from dbc import protocol
 from dbc.mcap_log import McapLog
 from firmware_sim.drive import FIRMWARE_VERSION
-from firmware_sim.rack import DriveRack
+from firmware_sim.rack import DriveRack, TruthRecorder
 
 #: Ground truth is logged at this period, s.
 TRUTH_PERIOD = 0.01
@@ -32,6 +33,13 @@ TRUTH_SCHEMA: dict[str, Any] = {
                 "properties": {
                     "node_id": {"type": "integer"},
                     "angle_deg": {"type": "number"},
+                    "angle_min_deg": {"type": "number",
+                                      "description": "Lowest true angle at the drive's ticks "
+                                                     "since the previous sample, and now"},
+                    "angle_max_deg": {"type": "number",
+                                      "description": "Highest true angle at the drive's "
+                                                     "ticks since the previous sample, and "
+                                                     "now"},
                     "velocity_dps": {"type": "number"},
                     "applied_volts": {"type": "number"},
                     "power_state": {"type": "string"},
@@ -41,7 +49,8 @@ TRUTH_SCHEMA: dict[str, Any] = {
                     "plugged": {"type": "boolean",
                                 "description": "On the bus and powered (fault injection)"},
                 },
-                "required": ["node_id", "angle_deg", "velocity_dps", "applied_volts",
+                "required": ["node_id", "angle_deg", "angle_min_deg", "angle_max_deg",
+                             "velocity_dps", "applied_volts",
                              "power_state", "mode", "fault", "rejected_frames", "plugged"],
             },
         },
@@ -50,15 +59,28 @@ TRUTH_SCHEMA: dict[str, Any] = {
 }
 
 
-def truth_message(rack: DriveRack) -> dict[str, Any]:
-    """Return the ground truth of every joint as one ``armreg.SimTruth`` message."""
+def truth_message(rack: DriveRack, truth: TruthRecorder, since: float,
+                  now: float) -> dict[str, Any]:
+    """Return the ground truth of every joint as one ``armreg.SimTruth`` message.
+
+    ``truth`` holds the angles at every tick; their range since ``since``, s, and the angle
+    now go with the sample: a joint hunting across an encoder count can cross it and come back
+    between two samples, and a host's reading is judged against what the encoder read.
+    """
+    ranges = []
+    for index, joint in enumerate(rack.joints):
+        ticks = truth.angle_range(index, since, now)
+        angle = joint.angle_deg
+        ranges.append((angle, angle) if ticks is None
+                      else (min(ticks[0], angle), max(ticks[1], angle)))
     return {"joints": [
         {"node_id": drive.node_id, "angle_deg": joint.angle_deg,
+         "angle_min_deg": low, "angle_max_deg": high,
          "velocity_dps": joint.velocity_dps, "applied_volts": joint.applied_volts,
          "power_state": drive.state.name, "mode": drive.mode.name, "fault": drive.fault.name,
          "rejected_frames": drive.rejected_frames,
          "plugged": drive.node_id not in rack.unplugged}
-        for drive, joint in zip(rack.drives, rack.joints, strict=True)
+        for drive, joint, (low, high) in zip(rack.drives, rack.joints, ranges, strict=True)
     ]}
 
 
@@ -75,13 +97,16 @@ def run_realtime(rack: DriveRack, bus: can.BusABC, duration: float | None = None
     origin_ns, start = time.time_ns(), time.monotonic()
     log = McapLog(truth_log, time_origin_ns=origin_ns, profile="armreg") \
         if truth_log is not None else None
+    # Every tick's angles, for their range between samples; a second's worth is plenty.
+    truth = TruthRecorder(len(rack.joints), keep_seconds=1.0)
     if log is not None:
+        rack.truth = truth
         major, minor, patch = FIRMWARE_VERSION
         log.metadata("armreg-sim", {
             "firmware_version": f"{major}.{minor}.{patch}", "dbc_sha256": protocol.dbc_sha256(),
             "plant": rack.plant.source,
             "joints": json.dumps([vars(j) for j in rack.plant.joints])})
-    next_truth = 0.0
+    next_truth, last_truth = 0.0, -math.inf
     try:
         while keep_running():
             now = time.monotonic() - start
@@ -95,8 +120,9 @@ def run_realtime(rack: DriveRack, bus: can.BusABC, duration: float | None = None
             for frame in rack.tick_due(now):
                 bus.send(frame)
             if log is not None and now >= next_truth:
-                log.write(TRUTH_TOPIC, TRUTH_SCHEMA, now, truth_message(rack))
-                next_truth = now + TRUTH_PERIOD
+                log.write(TRUTH_TOPIC, TRUTH_SCHEMA, now,
+                          truth_message(rack, truth, last_truth, now))
+                next_truth, last_truth = now + TRUTH_PERIOD, now
     finally:
         if log is not None:
             log.close()

@@ -251,9 +251,16 @@ def test_firmware_rebases_on_a_weight_write(designs: dict[int, PidGains]) -> Non
     assert changed[0] - kept[0] == pytest.approx(skipped, abs=1e-9)
     for b in (bench, kept_bench):
         b.send("SETPOINT", position=1.5, velocity=0.0, voltage=0.0)
-    changed, kept = run(bench, physics, 100), run(kept_bench, kept_physics, 100)
-    # The new weight acts on the next set-point change (the skipped D update still fading).
-    assert changed[0] - kept[0] == pytest.approx(design.kp * (1.0 - design.beta) * 0.5, rel=0.02)
+    # Both laws read the same encoder: apart, one joint could cross a count the other does not,
+    # and one count is a D kick of kd q / T, a volt here.
+    counts = kept_physics.encoder_counts
+    step_changed, step_kept = bench.tick(counts), kept_bench.tick(counts)
+    # The new weight acts on the next set-point change, beside the skipped D update still
+    # fading (none once the joint rests on a count, the half-volt it is here while it hunts).
+    fading = bench.drive._loop.derivative - kept_bench.drive._loop.derivative
+    kp, beta = (kept_bench.drive.params[name] for name in ("kp", "setpoint_weight_p"))
+    assert beta == pytest.approx(design.beta, rel=1e-6)  # as a 32-bit parameter
+    assert step_changed - step_kept == pytest.approx(kp * (1.0 - beta) * 0.5 + fading, abs=1e-9)
 
 
 # -- anti-windup -------------------------------------------------------------------------

@@ -152,6 +152,23 @@ class Truth:
         pytest.fail(f"joint {index + 1} never reached that state after {t_ns}")
 
 
+def passed_through(truth: Truth, index: int, t: np.ndarray,
+                   half_window: float) -> tuple[np.ndarray, np.ndarray]:
+    """Return joint ``index``'s lowest and highest true angle within ``half_window`` of ``t``.
+
+    Each truth sample carries the range of the angles at the drive's ticks since the one
+    before; the window takes the samples that cover it, one past its end.
+    """
+    low_angles, high_angles = truth.series(index, "angle_min_deg"), truth.series(
+        index, "angle_max_deg")
+    first = np.searchsorted(truth.t_ns, t - half_window)
+    last = np.minimum(np.searchsorted(truth.t_ns, t + half_window, side="right") + 1,
+                      len(truth.t_ns))
+    low = np.array([low_angles[i:j].min() for i, j in zip(first, last, strict=True)])
+    high = np.array([high_angles[i:j].max() for i, j in zip(first, last, strict=True)])
+    return low, high
+
+
 def test_the_pipeline_across_processes_with_a_second_master_and_a_killed_host(
         bench: Bench) -> None:
     # Identification, and meanwhile a second host: refused, and the first keeps control.
@@ -215,32 +232,32 @@ def test_the_pipeline_across_processes_with_a_second_master_and_a_killed_host(
         for index, joint in enumerate(plant.joints):
             logged = list(playback.messages([f"/joint/{joint.node_id}/state"]))
             t = np.array([m.log_time for m in logged], dtype=float)
-            angle = np.interp(t, truth.t_ns.astype(float), truth.series(index, "angle_deg"))
-            # One encoder count (the encoder floors), plus how far the joint moves in the
-            # feedback's age when it is logged: the sample is taken at the drive's tick, the
-            # host stamps the frame at reception, and on this virtual machine a frame can wait
-            # in a scheduling gap of up to 40 ms (docs/performance.md): 50 ms at the fastest
-            # the joint went around the sample.
-            speed = np.max([np.abs(np.interp(t + shift * 1e9, truth.t_ns.astype(float),
-                                             truth.series(index, "velocity_dps")))
-                            for shift in np.arange(-FEEDBACK_AGE, FEEDBACK_AGE + 1e-9, 0.01)],
-                           axis=0)
+            # The encoder floors: the logged position is within one count of an angle the
+            # joint passed through at a tick around the sample. The sample is taken at the
+            # drive's tick and stamped by the host at reception; on this virtual machine a
+            # frame can wait in a scheduling gap of up to 40 ms (docs/performance.md), so 50 ms
+            # either side. The truth gives the range of the angles at the ticks between its
+            # samples: a joint hunting across a count can cross it and come back in between.
+            low, high = passed_through(truth, index, t, FEEDBACK_AGE * 1e9)
             seen = np.array([m.data["position_deg"] for m in logged])
-            error = np.abs(seen - angle)
-            worst = int(np.argmax(error - speed * FEEDBACK_AGE))
-            assert np.all(error <= 360.0 / joint.counts_per_rev + speed * FEEDBACK_AGE), (
-                index, error[worst], speed[worst])
+            outside = np.maximum(np.maximum(low - seen, seen - high), 0.0)
+            worst = int(np.argmax(outside))
+            assert np.all(outside <= 360.0 / joint.counts_per_rev), (
+                index, seen[worst], low[worst], high[worst])
     table = "\n".join(t for _, t in played.lines)
     rms = [float(re.split(r"\s{2,}", line)[2]) for line in table.splitlines()
            if line.startswith("pass at 100%")]
     assert len(rms) == 3 and max(rms) <= 0.05, table
 
-    # The killed host: every drive leaves ENABLED within its watchdog timeout (the last
-    # frame was sent before the kill; the truth is sampled every 10 ms), every joint is
-    # still within 1 s and none moves more than 1 deg after the kill.
+    # The killed host: every drive leaves ENABLED within its watchdog timeout, every joint is
+    # still within 1 s and none moves more than 1 deg after the kill. The last frame was sent
+    # before the kill; a truth sample shows the drives after their ticks up to its time, but
+    # a sample can be late (the simulator's process held up), so the claim is checked on the
+    # last sample still ENABLED, within a tick of the watchdog's expiry.
     for index in range(3):
         left = truth.first_after(kill_ns, index, lambda j: j["power_state"] != "ENABLED")
-        assert left - kill_ns <= (WATCHDOG + TRUTH_SAMPLE) * 1e9, index
+        enabled_until = truth.t_ns[truth.t_ns < left][-1]
+        assert enabled_until - kill_ns <= (WATCHDOG + 0.002) * 1e9, (index, left - kill_ns)
         after = truth.t_ns >= kill_ns
         angles = truth.series(index, "angle_deg")[after]
         assert np.max(np.abs(angles - angles[0])) <= 1.0, index

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -14,7 +16,7 @@ import pytest
 
 from armreg_embedded.cli import main
 from armreg_embedded.cycle import Feedback
-from armreg_embedded.design import DesignSpec, PidDesign
+from armreg_embedded.design import DesignError, DesignSpec, PidDesign
 from armreg_embedded.fit import FitResult
 from armreg_embedded.identify import IdentificationError, paper_plan
 from armreg_embedded.phases.design import DesignRunner, StepCheck
@@ -23,6 +25,8 @@ from armreg_embedded.profile import Profile, ProfileError
 from armreg_embedded.session import DataPaths, PhaseError, Session
 from armreg_embedded.simulator import EmbeddedConnection, open_embedded
 from armreg_embedded.supervisor import SupervisorState, TransitionRefused
+from dbc import protocol
+from dbc.protocol import DriveMode, PowerState
 from firmware_sim.arm import REPRESENTATIVE_POSE_DEG, MujocoArm
 from firmware_sim.plant import load_plant
 
@@ -279,6 +283,40 @@ def test_an_estop_from_another_node_mid_phase_goes_to_estop(tmp_path: Path) -> N
         assert s.state is SupervisorState.ESTOP
         assert "E-stop reported by drive(s) [1, 2, 3]" in s.supervisor.history[-1].reason
         pendant.shutdown()
+
+
+def test_the_host_cycles_while_it_computes_on_a_clock_of_its_own(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A fit or a design computed while time runs on (real drives) keeps the watchdogs fed."""
+    with open_embedded() as connection, Session(connection, DataPaths.under(tmp_path)) as s:
+        assert isinstance(connection, EmbeddedConnection)
+        s.start()
+        s.drives.bring_to(s.drives.nodes, PowerState.ENABLED, DriveMode.POSITION)
+        clock, host = connection.clock, threading.get_ident()
+        # Where time waits for the host, the work runs in its thread and no time passes.
+        before = clock.now()
+        assert s.compute(threading.get_ident) == host and clock.now() == before
+        # Time running on its own: a computation lasting three watchdog timeouts.
+        monkeypatch.setattr(clock, "waits_for_host", False)
+        timeout = protocol.dbc_attribute("WatchdogDefault") / 1000.0
+
+        def fit() -> int:
+            given_up = time.monotonic() + 30.0  # the host not cycling leaves time still
+            while clock.now() < before + 3 * timeout:
+                if time.monotonic() > given_up:
+                    raise TimeoutError("session time stood still while the host computed")
+                time.sleep(0.001)
+            return threading.get_ident()
+
+        assert s.compute(fit) != host
+        assert clock.now() >= before + 3 * timeout
+        assert [d.state for d in connection.simulator.rack.drives] == [PowerState.ENABLED] * 3
+
+        def impossible() -> None:
+            raise DesignError("no gains meet the spec")
+
+        with pytest.raises(DesignError, match="no gains meet the spec"):
+            s.compute(impossible)
 
 
 def test_a_missing_drive_is_a_clear_error(tmp_path: Path) -> None:

@@ -32,8 +32,11 @@ from dbc.timing import period
 class SteppedClock:
     """A clock that stands still until told: ``wait_until`` (or ``t``) moves it."""
 
+    waits_for_host = True
+
     def __init__(self) -> None:
         self.t = 0.0
+        self.origin_ns = time.time_ns()
 
     def now(self) -> float:
         """Return the time, s."""

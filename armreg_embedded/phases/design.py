@@ -95,10 +95,9 @@ class DesignRunner(PhaseRunner):
         source = "paper eq. 9" if paper_gains else "pole placement"
         s.supervisor.design(f"{source} gains, POT {spec.pot:.1%}, ts {spec.ts:g} s, "
                             f"b = {spec.b_multiplier:g} zd wd, {spec.loop_hz:g} Hz")
-        designs: dict[NodeId, PidDesign] = {}
         try:
-            for node in s.drives.nodes:
-                designs[node] = self._design_joint(node, spec, paper_gains)
+            designs = s.compute(lambda: {node: self._design_joint(node, spec, paper_gains)
+                                         for node in s.drives.nodes})
         except DesignError as exc:
             s.supervisor.finish(f"design refused: {exc}")
             raise

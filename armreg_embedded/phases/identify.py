@@ -78,7 +78,7 @@ class IdentifyRunner(PhaseRunner):
             except IdentificationError as exc:
                 s.supervisor.finish(f"identification failed: {exc}")
                 raise
-            results.update(run.fit())
+            results.update(s.compute(run.fit))
         drives.bring_to(nodes, PowerState.READY)
         for node, result in results.items():
             s.log.record("/identify/fit", IDENTIFICATION_FIT, s.clock.now(),
