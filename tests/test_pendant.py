@@ -26,6 +26,7 @@ from armreg_embedded.subparsers.console import pendant_on
 from armreg_embedded.supervisor import SupervisorState
 from dbc import protocol
 from dbc.protocol import FaultCode, PowerState
+from tests.conftest import ONE_STROKE
 
 #: One step size, under P gains about three times the paper's (a step settles in under two
 #: seconds, not five): the pendant's keys, not the identification's accuracy, are under test.
@@ -41,8 +42,12 @@ def plans(nodes: tuple[int, ...]) -> tuple[JointPlan, ...]:
 
 
 def pendant(root: Path) -> tuple[PendantApp, PendantController, Callable[[], None]]:
-    """A pendant on the default arm in virtual time (as fast as it goes)."""
-    connection = open_connection(BusSelection(), paced=False)
+    """A pendant on the default arm in virtual time (as fast as it goes).
+
+    The operator's hand teaches the painting pass's first stroke (tests/conftest.py
+    ``ONE_STROKE``): its 4.5 s play back and are stopped mid-way as the whole 14.5 s would be.
+    """
+    connection = open_connection(BusSelection(hand=ONE_STROKE), paced=False)
     app = pendant_on(connection, DataPaths.under(root), plans)
     return app, app.controller, connection.close
 
