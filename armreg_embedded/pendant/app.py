@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+from collections.abc import Sequence
 from typing import ClassVar
 
 from rich.text import Text
@@ -15,9 +16,10 @@ from textual.app import App, ComposeResult
 from textual.binding import Binding, BindingType
 from textual.containers import Horizontal, Vertical
 from textual.screen import ModalScreen
-from textual.widgets import DataTable, Footer, Input, Label, OptionList, RichLog, Sparkline, Static
+from textual.widgets import Footer, Input, Label, OptionList, RichLog, Sparkline, Static
 
 from armreg_embedded.pendant.controller import (
+    FAULT_WORDS,
     TRACE_SECONDS,
     Job,
     PendantController,
@@ -30,8 +32,12 @@ from armreg_embedded.supervisor import PHASES, SupervisorState
 #: How often the screen reads the controller's view, s.
 REFRESH = 0.1
 
-#: The drive table's columns.
-DRIVE_COLUMNS = ("node", "power", "mode", "fault", "hb ms", "pos °", "set °", "err °", "V")
+#: The drive table's columns and their widths, characters: the widest value each shows
+#: (``DISABLED``, a fault in words, ``-180.00``), so that the table never reflows while the
+#: arm moves; 79 in all, for the 80 columns the pendant is made for.
+DRIVE_COLUMNS = (("node", 4), ("power", 8), ("mode", 8),
+                 ("fault", max(len(words) for words in FAULT_WORDS.values())), ("hb ms", 5),
+                 ("pos °", 7), ("set °", 7), ("err °", 7), ("V", 6))
 
 #: What each key does, for the help screen (the footer shows the short names).
 HELP = """\
@@ -48,6 +54,13 @@ HELP = """\
 [b]r[/b]  reset a fault or an E-stop             [b]a[/b]  acknowledge the flagged fault
 [b]q[/b]  quit: the drives are stopped and disabled first
 """
+
+
+def _drive_line(cells: Sequence[str], style: str) -> Text:
+    """Return one line of the drive table, each cell padded to its column."""
+    return Text(" ".join(f"{cell:<{width}.{width}}" if index < 4 else f"{cell:>{width}.{width}}"
+                         for index, (cell, (_, width)) in enumerate(
+                             zip(cells, DRIVE_COLUMNS, strict=True))), style)
 
 
 def _figure(value: float | None, digits: int) -> str:
@@ -194,7 +207,7 @@ class PendantApp(App[None]):
     #state.fault { background: $error-darken-1; }
     #state.estop { background: $error; text-style: bold reverse; }
     #status { width: 1fr; padding: 0 1; height: 3; text-wrap: nowrap; text-overflow: ellipsis; }
-    #drives { height: 4; }
+    #drives { height: 4; padding: 0 0 0 1; text-wrap: nowrap; }
     #joints { height: 7; }
     .joint { border: round $panel-lighten-2; width: 1fr; height: 7; }
     .plot { height: 4; }
@@ -248,10 +261,7 @@ class PendantApp(App[None]):
         with Horizontal(id="top"):
             yield Static("IDLE", id="state")
             yield Static(id="status")
-        table: DataTable[str] = DataTable(id="drives", show_cursor=False, zebra_stripes=True)
-        for column in DRIVE_COLUMNS:
-            table.add_column(column, key=column)
-        yield table
+        yield Static(id="drives")
         with Horizontal(id="joints"):
             for node in (1, 2, 3):
                 yield JointPlot(node)
@@ -265,7 +275,7 @@ class PendantApp(App[None]):
         # The main screen's widgets, kept: a dialog on top is the screen queries would search.
         self._state_box = self.query_one("#state", Static)
         self._status_box = self.query_one("#status", Static)
-        self._drive_table: DataTable[str] = self.query_one("#drives", DataTable)
+        self._drive_table = self.query_one("#drives", Static)
         self._joint_plots = list(self.query(JointPlot))
         self._progress_line = self.query_one("#progress", Static)
         self._fault_line = self.query_one("#fault", Static)
@@ -304,20 +314,16 @@ class PendantApp(App[None]):
                 self._log_seq = seq
 
     def _show_drives(self, view: PendantView) -> None:
-        table = self._drive_table
+        # Text in fixed columns, not a DataTable: redrawn ten times a second, a DataTable was
+        # 40 % of the screen's CPU, taken from the session's thread (docs/performance.md).
+        lines = [_drive_line([name for name, _ in DRIVE_COLUMNS], "bold underline")]
         for row in view.drives:
             age = None if row.heartbeat_age_s is None else 1e3 * row.heartbeat_age_s
-            cells = (str(row.node_id), row.power, row.mode, row.fault or "–", _figure(age, 0),
-                     _figure(row.position_deg, 2), _figure(row.setpoint_deg, 2),
-                     _figure(row.error_deg, 3), _figure(row.voltage, 2))
-            key = str(row.node_id)
-            if key not in table.rows:
-                table.add_row(*cells, key=key)
-                continue
-            # Cell by cell, and only the changed ones: a cleared table is laid out anew.
-            for column, cell in zip(DRIVE_COLUMNS, cells, strict=True):
-                if table.get_cell(key, column) != cell:
-                    table.update_cell(key, column, cell, update_width=True)
+            lines.append(_drive_line(
+                [str(row.node_id), row.power, row.mode, row.fault or "–", _figure(age, 0),
+                 _figure(row.position_deg, 2), _figure(row.setpoint_deg, 2),
+                 _figure(row.error_deg, 3), _figure(row.voltage, 2)], ""))
+        self._drive_table.update(Text("\n").join(lines), layout=False)
 
     def say(self, refused: str | None) -> None:
         """Tell the operator why a key did nothing (nothing when it was done)."""
