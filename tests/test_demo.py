@@ -33,8 +33,8 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> Demo:
         # about three times the paper's (each step settles in under two seconds, not five),
         # and the painting pass's first stroke, taught and played five times: the whole demo,
         # on the default arm, in a seventh of its time (test_session identifies as the paper
-        # does, the pendant's test teaches the whole pass); the figures of the shipped demo
-        # are what `armreg demo` prints (docs/method.md).
+        # does; the whole pass is what `armreg demo` teaches, tools/bench_session.py); the
+        # figures of the shipped demo are what `armreg demo` prints (docs/method.md).
         code = main(["demo", "--log-dir", str(folder), "--json", str(folder / "demo.json"),
                      "--steps", "30", "--p-gain", "1=0.2,2=0.1,3=0.3",
                      "--hand", str(ONE_STROKE)])
