@@ -9,8 +9,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -18,7 +16,7 @@ from typing import Any
 
 from armreg_embedded.fit import JointModel
 from dbc.errors import ArmregError
-from dbc.files import MIB, read_json
+from dbc.files import MIB, read_json, write_atomic
 from dbc.typechecking import NodeId
 
 PROFILE_FORMAT = "armreg-profile"
@@ -189,16 +187,8 @@ class Profile:
                            for n, r in sorted(self.joints.items())}}
 
     def save(self, path: Path) -> None:
-        """Write the profile atomically."""
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as stream:
-                json.dump(self.to_json(), stream, indent=2, sort_keys=True, allow_nan=False)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        """Write the profile atomically and durably (:func:`dbc.files.write_atomic`)."""
+        write_atomic(path, json.dumps(self.to_json(), indent=2, sort_keys=True, allow_nan=False))
 
     @classmethod
     def load(cls, path: Path) -> Profile:

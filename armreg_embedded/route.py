@@ -13,9 +13,7 @@ import csv
 import io
 import json
 import math
-import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dbc.errors import ArmregError
-from dbc.files import MIB, check_last_line_ends, read_json, read_text
+from dbc.files import MIB, check_last_line_ends, read_json, read_text, write_atomic
 
 CSV_HEADER = ("t", "j1", "j2", "j3")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
@@ -166,17 +164,6 @@ def _read_route(path: Path) -> str:
     return read_text(path, str(path), ROUTE_MAX_BYTES, "a route", RouteError)
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as stream:
-            stream.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 class RouteStore:
     """Routes kept in one folder.
 
@@ -199,9 +186,9 @@ class RouteStore:
         """Store a route (replacing one of the same name); return its CSV path."""
         self.folder.mkdir(parents=True, exist_ok=True)
         path = self.folder / f"{route.name}.csv"
-        _write_atomic(self.folder / f"{route.name}.json",
+        write_atomic(self.folder / f"{route.name}.json",
                       json.dumps(route.info, indent=2, sort_keys=True, default=str))
-        _write_atomic(path, route.to_csv())
+        write_atomic(path, route.to_csv())
         return path
 
     def load(self, name: str) -> Route:

@@ -1,5 +1,7 @@
-"""Reading the user's files that are read whole (plant, arm model, hand route, profile, route).
+"""Reading the user's files that are read whole, and writing the stored ones durably.
 
+The files read whole are the plant, the arm model, the hand route, the profile and the
+routes; the profile and the routes are also written, whole or not at all (`write_atomic`).
 Each kind has a size cap: a file beyond it (a log given as a plant, a disk image, a sparse
 file) is refused before any of it is read, instead of filling memory. Each refusal is the file
 kind's :class:`~dbc.errors.ArmregError` with one line naming the file.
@@ -10,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import stat
+import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -121,3 +124,29 @@ def check_last_line_ends(text: str, label: str, error: type[ArmregError]) -> Non
     if text and not text.endswith(("\n", "\r")):
         raise error(f"{label}: row {len(text.splitlines())} has no line end: the file looks "
                     "truncated (a whole file ends with a newline)")
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Replace the file at ``path`` by ``text``: afterwards it holds the old text or the new.
+
+    The text goes to a temporary file beside it, which is flushed to the disk and renamed over
+    the old one; the folder is flushed too, so that the rename itself survives a power cut
+    (a taught route or a tuned profile is an operator's morning). The folder is made if need
+    be; on any failure the temporary file is removed and the old file is as it was.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as stream:
+            stream.write(text)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    folder = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(folder)
+    finally:
+        os.close(folder)

@@ -8,6 +8,7 @@ is as it was.
 
 from __future__ import annotations
 
+import os
 import random
 import shutil
 import signal
@@ -29,6 +30,7 @@ from armreg_embedded.route import CSV_HEADER, Route, RouteStore
 from armreg_embedded.session import DataPaths, Session
 from armreg_embedded.simulator import open_embedded
 from dbc import protocol
+from dbc.files import write_atomic
 from dbc.mcap_log import MAGIC
 from firmware_sim.drive import FIRMWARE_VERSION, DriveFirmware
 from firmware_sim.plant import ARMS
@@ -398,3 +400,24 @@ def test_a_route_provenance_that_is_no_object_is_one_error_line(
     assert main(["teach", "--list", "--data", str(data)]) == 1
     assert_one_error_line(capsys.readouterr().err, f"{meta}: must be a JSON object, got list")
     assert_nothing_stored_changed(before, data)
+
+
+def test_a_stored_file_is_replaced_whole_and_on_the_disk_or_not_at_all(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A profile or route written is flushed to the disk, file and folder, before it counts;
+    a write that fails leaves the old file and no temporary one."""
+    target = tmp_path / "profiles" / "cell.json"
+    synced: list[int] = []
+    real_fsync = os.fsync
+
+    def fsync(fd: int) -> None:
+        synced.append(fd)
+        real_fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    write_atomic(target, '{"old": true}')
+    assert target.read_text() == '{"old": true}' and len(synced) == 2  # the file, the folder
+    with pytest.raises(UnicodeEncodeError):
+        write_atomic(target, "half, then a lone surrogate \ud800")
+    assert target.read_text() == '{"old": true}'
+    assert [p.name for p in target.parent.iterdir()] == ["cell.json"]
