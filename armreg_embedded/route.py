@@ -184,10 +184,9 @@ class RouteStore:
 
     def save(self, route: Route) -> Path:
         """Store a route (replacing one of the same name); return its CSV path."""
-        self.folder.mkdir(parents=True, exist_ok=True)
         path = self.folder / f"{route.name}.csv"
         write_atomic(self.folder / f"{route.name}.json",
-                      json.dumps(route.info, indent=2, sort_keys=True, default=str))
+                     json.dumps(route.info, indent=2, sort_keys=True, default=str))
         write_atomic(path, route.to_csv())
         return path
 

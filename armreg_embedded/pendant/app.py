@@ -32,12 +32,14 @@ from armreg_embedded.supervisor import PHASES, SupervisorState
 #: How often the screen reads the controller's view, s.
 REFRESH = 0.1
 
-#: The drive table's columns and their widths, characters: the widest value each shows
-#: (``DISABLED``, a fault in words, ``-180.00``), so that the table never reflows while the
-#: arm moves; 79 in all, for the 80 columns the pendant is made for.
-DRIVE_COLUMNS = (("node", 4), ("power", 8), ("mode", 8),
-                 ("fault", max(len(words) for words in FAULT_WORDS.values())), ("hb ms", 5),
-                 ("pos °", 7), ("set °", 7), ("err °", 7), ("V", 6))
+#: The drive table's columns: name, width in characters and alignment (words left, figures
+#: right). Each is as wide as the widest value it shows (``DISABLED``, a fault in words,
+#: ``-180.00``), so that the table never reflows while the arm moves: 79 characters in all,
+#: for the 80 columns the pendant is made for.
+DRIVE_COLUMNS = (("node", 4, "<"), ("power", 8, "<"), ("mode", 8, "<"),
+                 ("fault", max(len(words) for words in FAULT_WORDS.values()), "<"),
+                 ("hb ms", 5, ">"), ("pos °", 7, ">"), ("set °", 7, ">"), ("err °", 7, ">"),
+                 ("V", 6, ">"))
 
 #: What each key does, for the help screen (the footer shows the short names).
 HELP = """\
@@ -56,11 +58,13 @@ HELP = """\
 """
 
 
-def _drive_line(cells: Sequence[str], style: str) -> Text:
-    """Return one line of the drive table, each cell padded to its column."""
-    return Text(" ".join(f"{cell:<{width}.{width}}" if index < 4 else f"{cell:>{width}.{width}}"
-                         for index, (cell, (_, width)) in enumerate(
-                             zip(cells, DRIVE_COLUMNS, strict=True))), style)
+def _drive_line(cells: Sequence[str], style: str = "") -> Text:
+    """Return one line of the drive table, each cell cut or padded to its column."""
+    return Text(" ".join(f"{cell:{align}{width}.{width}}" for cell, (_, width, align)
+                         in zip(cells, DRIVE_COLUMNS, strict=True)), style)
+
+
+_DRIVE_HEADER = _drive_line([name for name, _, _ in DRIVE_COLUMNS], "bold underline")
 
 
 def _figure(value: float | None, digits: int) -> str:
@@ -316,13 +320,13 @@ class PendantApp(App[None]):
     def _show_drives(self, view: PendantView) -> None:
         # Text in fixed columns, not a DataTable: redrawn ten times a second, a DataTable was
         # 40 % of the screen's CPU, taken from the session's thread (docs/performance.md).
-        lines = [_drive_line([name for name, _ in DRIVE_COLUMNS], "bold underline")]
+        lines = [_DRIVE_HEADER]
         for row in view.drives:
             age = None if row.heartbeat_age_s is None else 1e3 * row.heartbeat_age_s
             lines.append(_drive_line(
                 [str(row.node_id), row.power, row.mode, row.fault or "–", _figure(age, 0),
                  _figure(row.position_deg, 2), _figure(row.setpoint_deg, 2),
-                 _figure(row.error_deg, 3), _figure(row.voltage, 2)], ""))
+                 _figure(row.error_deg, 3), _figure(row.voltage, 2)]))
         self._drive_table.update(Text("\n").join(lines), layout=False)
 
     def say(self, refused: str | None) -> None:
