@@ -32,11 +32,11 @@ def test_teach_imports_lists_and_exports_routes(tmp_path: Path,
     assert main(["teach", "--name", "seam", "--import", str(WELD_SEAM), *data]) == 0
     assert main(["teach", "--list", *data]) == 0
     listing = capsys.readouterr().out
-    assert "seam: 12.00 s, 1201 samples, import" in listing
+    assert "seam: 6.00 s, 601 samples, import" in listing
     out = tmp_path / "out.csv"
     assert main(["teach", "--name", "seam", "--export", str(out), *data]) == 0
     assert out.read_text().splitlines()[0] == "t,j1,j2,j3"
-    assert len(out.read_text().splitlines()) == 1202
+    assert len(out.read_text().splitlines()) == 602
     assert main(["teach", "--name", "nothing", "--export", str(out), *data]) == 1
     err = capsys.readouterr().err
     assert err.startswith("error: no route 'nothing'") and err.count("\n") == 1

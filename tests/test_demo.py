@@ -30,13 +30,15 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> Demo:
     capture.setattr("builtins.print", lambda *a, **k: lines.append(" ".join(map(str, a))))
     try:
         # One of the paper's ten step amplitudes, its representative 30 deg, under P gains
-        # about three times the paper's (each step settles in under two seconds, not five),
+        # eight, four and three times the paper's (each loop still overdamped, zeta 1.2, so
+        # the paper's formula method still reads a step without overshoot; each step settles
+        # in about two seconds, not ten),
         # and the painting pass's first stroke, taught and played five times: the whole demo,
         # on the default arm, in a seventh of its time (test_session identifies as the paper
         # does; the whole pass is what `armreg demo` teaches, tools/bench_session.py); the
         # figures of the shipped demo are what `armreg demo` prints (docs/method.md).
         code = main(["demo", "--log-dir", str(folder), "--json", str(folder / "demo.json"),
-                     "--steps", "30", "--p-gain", "1=0.2,2=0.1,3=0.3",
+                     "--steps", "30", "--p-gain", "1=0.5,2=0.4,3=0.5",
                      "--hand", str(ONE_STROKE)])
     finally:
         capture.undo()

@@ -28,10 +28,11 @@ from dbc import protocol
 from dbc.protocol import FaultCode, PowerState
 from tests.conftest import ONE_STROKE
 
-#: One step size, under P gains about three times the paper's (a step settles in under two
-#: seconds, not five): the pendant's keys, not the identification's accuracy, are under test.
+#: One step size, under P gains eight, four and three times the paper's (still overdamped, a
+#: step settles in about a second, not ten): the pendant's keys, not the identification's
+#: accuracy, are under test.
 STEPS = (10.0,)
-P_GAINS = {1: 0.2, 2: 0.1, 3: 0.3}
+P_GAINS = {1: 0.5, 2: 0.4, 3: 0.5}
 
 ESTOP_ID = protocol.frame_id("ESTOP")
 

@@ -48,9 +48,11 @@ class Identified:
     states: list[SupervisorState]
 
 
-#: Three of the paper's ten amplitudes, its representative 30 deg among them: the default arm
-#: is identified as the demo does it (one joint at a time), in a third of the time.
-SHORT_STEPS_DEG = (10.0, 30.0, 50.0)
+#: Two of the paper's ten amplitudes, its representative 30 deg and its largest: the default
+#: arm is identified as the demo does it (one joint at a time). The 10 deg step added nothing
+#: the bounds below see (a/K within 0.05 % of the linearisation's with and without it) and took
+#: 42 of its 150 simulated seconds.
+SHORT_STEPS_DEG = (30.0, 50.0)
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +108,7 @@ def test_session_went_through_identify_and_design(identified: Identified) -> Non
         assert gains.kp == pytest.approx(identified.designs[node].kp)
         assert gains.verification is not None and model.provenance is not None
         assert gains.verification["overshoot_pct"] <= 5.5
-        assert model.provenance["steps"] == 6  # 3 amplitudes, out and back
+        assert model.provenance["steps"] == 4  # 2 amplitudes, out and back
         assert model.provenance["stepping"] == "sequential"
     logs = list((identified.root / "sessions").glob("*.mcap"))
     assert len(logs) == 1 and not list((identified.root / "sessions").glob("*.active"))
