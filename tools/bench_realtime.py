@@ -272,17 +272,60 @@ def playback_reports(log: SessionLogFile) -> list[dict[str, Any]]:
     return log.records("/playback/report")
 
 
-def virtual_playback(data: Path, plant: Path, route: str, work: Path) -> dict[str, Any]:
-    """Play the route once on the embedded simulator; return its ``/playback/report``."""
+def tracking_lag(log: SessionLogFile) -> dict[int, dict[str, float]]:
+    """Return per joint how much of the tracking error is a time lag, from ``/playback/tracking``.
+
+    Over the route stage of every playback, the error (reference - position) is fitted by
+    least squares as ``lag * v + c2 * acc + bias``, with the reference's velocity and
+    acceleration taken by differences: a set-point that takes effect ``lag`` s late, or a
+    position sampled ``lag`` s before its time stamp, gives ``lag * v``. Returned per joint:
+    ``lag_s`` and the RMS left once the fitted lag is taken out (``rms_without_lag_deg``),
+    beside the RMS (``rms_deg``) of the same samples.
+    """
+    samples: dict[int, list[tuple[float, float, float]]] = {}
+    for message in log.messages(["/playback/tracking"]):
+        d = message.data
+        if d["stage"] == "route":
+            samples.setdefault(d["node_id"], []).append(
+                (d["t"], d["reference_deg"] - d["position_deg"], d["reference_deg"]))
+    lags = {}
+    for node, rows in sorted(samples.items()):
+        t, error, reference = np.array(rows).T
+        # Differences within one playback only: a step between two is no velocity.
+        runs = np.flatnonzero((np.diff(t) <= 0.0) | (np.diff(t) > 0.1)) + 1
+        v, acc = (np.concatenate(parts) for parts in zip(
+            *[_derivatives(tt, rr) for tt, rr in zip(np.split(t, runs),
+                                                     np.split(reference, runs), strict=True)],
+            strict=True))
+        fit = np.c_[v, acc, np.ones(len(v))]
+        coef, *_ = np.linalg.lstsq(fit, error, rcond=None)
+        rest = error - coef[0] * v
+        lags[node] = {"lag_s": float(coef[0]), "rms_deg": float(np.sqrt(np.mean(error ** 2))),
+                      "rms_without_lag_deg": float(np.sqrt(np.mean(rest ** 2)))}
+    return lags
+
+
+def _derivatives(t: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Return the velocity and acceleration of samples ``q(t)`` by differences (0 if < 3)."""
+    if len(t) < 3:
+        return np.zeros(len(t)), np.zeros(len(t))
+    v = np.gradient(q, t)
+    return v, np.gradient(v, t)
+
+
+def virtual_playback(data: Path, plant: Path, route: str,
+                     work: Path) -> tuple[dict[str, Any], dict[int, dict[str, float]]]:
+    """Play the route once on the embedded simulator; return its report and tracking lag."""
     folder = work / "virtual"
     run_child("armreg playback (virtual time)", _armreg(
         "playback", "--data", str(data), "--log-dir", str(folder), "--route", route,
         "--plant", str(plant)), work / "virtual.out")
     with SessionLogFile(session_logs(folder)[-1]) as log:
         reports = playback_reports(log)
+        lag = tracking_lag(log)
     if not reports:
         raise RuntimeError(f"the virtual-time playback logged no report (see {folder})")
-    return reports[-1]
+    return reports[-1], lag
 
 
 # -- the host mode: one session playing the route back for a while --------------------------
@@ -574,7 +617,7 @@ def measure(data: Path, plant: Path, route: str, seconds: float, work: Path,
             playback_s=sum(p.duration_s for p in phases(log) if p.state == "PLAYBACK"),
             cycle=host_cycle(log, sent), heartbeat=heartbeat(sent),
             watchdog=watchdog_trips(truth, log), reports=len(reports),
-            rms=pooled_rms(reports),
+            rms=pooled_rms(reports), lag=tracking_lag(log),
             warnings=[m.data["message"] for m in log.messages(["/log"])
                       if m.data["level"] >= 3][:10])
     if host.usage.returncode != 0:
@@ -642,6 +685,13 @@ def summary_text(result: dict[str, Any]) -> str:
          "real-time max deg", "ratio"],
         [[n, virtual.get(n), r["rms_deg"], r["worst_rms_deg"], r["max_err_deg"],
           ratios.get(n)] for n, r in rms.items()])]
+    lag, virtual_lag = rt["lag"], result["virtual_lag"]
+    lines += ["the error's time lag (error fitted as lag * v + c * acc + bias, route stage):",
+              table(["joint", "virtual lag us", "real-time lag us", "real-time RMS deg",
+                     "real-time RMS without the lag deg"],
+                    [[n, 1e6 * virtual_lag[n]["lag_s"] if n in virtual_lag else None,
+                      1e6 * r["lag_s"], r["rms_deg"], r["rms_without_lag_deg"]]
+                     for n, r in lag.items()])]
     procs = rt["processes"]
     lines += ["processes (wait4; CPU share = user+sys CPU s / wall s):", table(
         ["process", "wall s", "CPU s", "CPU share", "peak RSS MB", "RSS start MB",
@@ -708,7 +758,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         result["demo"] = run_demo(folder, plant, args.steps, work)
         data = data or folder
     print("virtual-time playback …", flush=True)
-    report = virtual_playback(data, plant, args.route, work)
+    report, result["virtual_lag"] = virtual_playback(data, plant, args.route, work)
     result["virtual"] = {j["node_id"]: j["rms_deg"] for j in report["joints"]}
     seconds = 60.0 * args.soak if args.soak is not None else args.seconds
     print(f"real-time playback for {seconds:g} s …", flush=True)
