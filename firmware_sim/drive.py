@@ -97,6 +97,9 @@ class DriveFirmware:
         The host the drive follows (its ``HOST_HEARTBEAT.owner``), 0 for none.
     output_volts : float
         Voltage the power stage applies until the next tick, V.
+    reference : float or None
+        The reference the position law followed at the last tick, deg; None if it did not
+        run (disabled, FREE or VOLTAGE mode, braking).
     """
 
     def __init__(self, joint: DriveJoint) -> None:
@@ -108,6 +111,7 @@ class DriveFirmware:
         self.fault = FaultCode.NONE
         self.owner = 0
         self.output_volts = 0.0
+        self.reference: float | None = None
         self.position = 0.0
         self.velocity = 0.0
         self.saturated = False
@@ -297,6 +301,7 @@ class DriveFirmware:
                 or (self.position > self.params.values["position_max"] and moving > 0))
 
     def _control(self, now: float) -> float:
+        self.reference = None
         if self.state not in _ACTIVE:
             return 0.0
         limit = self.params.values["voltage_limit"]
@@ -318,6 +323,7 @@ class DriveFirmware:
     def _position_loop(self, reference: float, feedforward: float) -> float:
         """Run the position law (``dbc.drive_law``) on the measured angle."""
         output = self._loop.output(self._gains, reference, self.position, feedforward)
+        self.reference = reference
         self.saturated = self._loop.saturated
         return output
 

@@ -40,6 +40,10 @@ TRUTH_SCHEMA: dict[str, Any] = {
                                       "description": "Highest true angle at the drive's "
                                                      "ticks since the previous sample, and "
                                                      "now"},
+                    "reference_deg": {"type": ["number", "null"],
+                                      "description": "The reference the drive's position law "
+                                                     "followed at its last tick (null while "
+                                                     "it does not run)"},
                     "velocity_dps": {"type": "number"},
                     "applied_volts": {"type": "number"},
                     "power_state": {"type": "string"},
@@ -50,7 +54,7 @@ TRUTH_SCHEMA: dict[str, Any] = {
                                 "description": "On the bus and powered (fault injection)"},
                 },
                 "required": ["node_id", "angle_deg", "angle_min_deg", "angle_max_deg",
-                             "velocity_dps", "applied_volts",
+                             "reference_deg", "velocity_dps", "applied_volts",
                              "power_state", "mode", "fault", "rejected_frames", "plugged"],
             },
         },
@@ -63,9 +67,12 @@ def truth_message(rack: DriveRack, truth: TruthRecorder, since: float,
                   now: float) -> dict[str, Any]:
     """Return the ground truth of every joint as one ``armreg.SimTruth`` message.
 
-    ``truth`` holds the angles at every tick; their range since ``since``, s, and the angle
-    now go with the sample: a joint hunting across an encoder count can cross it and come back
-    between two samples, and a host's reading is judged against what the encoder read.
+    The joints' state is the arm's at its next tick (``rack.next_tick``), which it has been
+    moved on to; ``truth`` holds the angles at every tick up to ``now``, s: their range since
+    ``since`` and the angle at the next tick go with the sample (a joint hunting across an
+    encoder count can cross it and come back between two samples, and a host's reading is
+    judged against what the encoder read). ``reference_deg`` is the reference each drive's
+    position law followed at its last tick, None while the law does not run.
     """
     ranges = []
     for index, joint in enumerate(rack.joints):
@@ -75,7 +82,7 @@ def truth_message(rack: DriveRack, truth: TruthRecorder, since: float,
                       else (min(ticks[0], angle), max(ticks[1], angle)))
     return {"joints": [
         {"node_id": drive.node_id, "angle_deg": joint.angle_deg,
-         "angle_min_deg": low, "angle_max_deg": high,
+         "angle_min_deg": low, "angle_max_deg": high, "reference_deg": drive.reference,
          "velocity_dps": joint.velocity_dps, "applied_volts": joint.applied_volts,
          "power_state": drive.state.name, "mode": drive.mode.name, "fault": drive.fault.name,
          "rejected_frames": drive.rejected_frames,
@@ -120,9 +127,12 @@ def run_realtime(rack: DriveRack, bus: can.BusABC, duration: float | None = None
             for frame in rack.tick_due(now):
                 bus.send(frame)
             if log is not None and now >= next_truth:
-                log.write(TRUTH_TOPIC, TRUTH_SCHEMA, now,
+                # The arm has moved on to the next tick (the drives' outputs hold until it):
+                # the sample is stamped with the time of the state it shows.
+                at = rack.next_tick
+                log.write(TRUTH_TOPIC, TRUTH_SCHEMA, at,
                           truth_message(rack, truth, last_truth, now))
-                next_truth, last_truth = now + TRUTH_PERIOD, now
+                next_truth, last_truth = now + TRUTH_PERIOD, at
     finally:
         if log is not None:
             log.close()

@@ -208,7 +208,12 @@ def test_info_reads_the_simulators_ground_truth_log(tmp_path: Path) -> None:
     with SessionLogFile(path) as truth:
         text = info_text(truth)
         assert [t.topic for t in truth.topics()] == ["/sim/truth"]
+        stamps = np.array([m.log_time for m in truth.messages(["/sim/truth"])])
     assert "armreg.SimTruth" in text and "not a supervisor session log" in text
+    # Each sample is stamped with the time of the state it shows, a drive tick (every 1 ms
+    # from the simulator's start), not with when it was written.
+    ticks = np.diff(stamps) / 1e6
+    assert len(stamps) > 20 and np.allclose(ticks, np.round(ticks), atol=1e-3)
 
 
 def test_report_tracking_is_recomputed_from_the_logged_samples(
