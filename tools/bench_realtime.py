@@ -1,8 +1,9 @@
 """Benchmark issue 9's real-time figures: host and ``python -m firmware_sim`` in two processes.
 
 Virtual time first (fast): ``armreg demo`` identifies, designs and teaches on the embedded
-simulator (unless ``--data DIR`` holds a profile and the route already), and ``armreg
-playback`` plays the route there once: the virtual-time RMS. Then, in a network namespace
+simulator (unless ``--data DIR`` holds a profile and the route already), and a session plays
+the route there once, as ``armreg playback`` does: the virtual-time RMS, and the true
+tracking from the simulator's ground truth. Then, in a network namespace
 made for the run (firmware_sim.netns; no multicast leaves it), ``python -m firmware_sim``
 serves the drives in real time on ``udp_multicast`` and a host process (this script's
 ``host`` mode: a session playing the route back again and again) runs for ``--seconds`` of
@@ -10,7 +11,9 @@ playback, both under ``chrt -r 10`` where allowed. Every figure comes from the h
 session log, the simulator's ground-truth log or the operating system (``wait4`` resource
 usage, ``/proc/<pid>/status``): host cycle period and gaps from the SETPOINT frames sent
 while streaming, heartbeat gaps against the drives' default watchdog timeout, watchdog
-trips, playback RMS against the virtual-time figure, CPU share and peak RSS per process.
+trips, playback RMS against the virtual-time figure and how much of it is a time lag, the
+true tracking and how the set-points reached the drives (`/sim/truth`), CPU share and peak
+RSS per process.
 ``--soak MINUTES`` plays back for that long instead and fits a line to the RSS samples
 (MB per minute), ``--demo-rss`` also reports the demo's peak RSS and speed.
 
@@ -48,6 +51,7 @@ from armreg_embedded.report import table
 from armreg_embedded.subparsers.common import add_bus_arguments, open_session
 from armreg_embedded.subparsers.demo import DEMO_ROUTE
 from dbc import protocol
+from dbc.drive_law import DEFAULT_LOOP_HZ
 from dbc.timing import period, watchdog_default
 from firmware_sim.netns import inside, network_namespace
 from firmware_sim.plant import DEFAULT_PLANT
@@ -58,6 +62,8 @@ P99_TARGET_S = 0.0005
 GAP_S = 0.005
 PLAYBACK_TARGET_S = 60.0
 RMS_RATIO_TARGET = 1.5
+#: The drives' control loop period at power-up, s (the parameter table's loop rate).
+LOOP_PERIOD = 1.0 / DEFAULT_LOOP_HZ
 
 #: The multicast group of the run (only ever inside the namespace).
 CHANNEL = "239.74.163.9"
@@ -291,12 +297,8 @@ def tracking_lag(log: SessionLogFile) -> dict[int, dict[str, float]]:
     lags = {}
     for node, rows in sorted(samples.items()):
         t, error, reference = np.array(rows).T
-        # Differences within one playback only: a step between two is no velocity.
-        runs = np.flatnonzero((np.diff(t) <= 0.0) | (np.diff(t) > 0.1)) + 1
-        v, acc = (np.concatenate(parts) for parts in zip(
-            *[_derivatives(tt, rr) for tt, rr in zip(np.split(t, runs),
-                                                     np.split(reference, runs), strict=True)],
-            strict=True))
+        v = _velocity(t, reference)
+        acc = _velocity(t, v)
         fit = np.c_[v, acc, np.ones(len(v))]
         coef, *_ = np.linalg.lstsq(fit, error, rcond=None)
         rest = error - coef[0] * v
@@ -305,27 +307,114 @@ def tracking_lag(log: SessionLogFile) -> dict[int, dict[str, float]]:
     return lags
 
 
-def _derivatives(t: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Return the velocity and acceleration of samples ``q(t)`` by differences (0 if < 3)."""
-    if len(t) < 3:
-        return np.zeros(len(t)), np.zeros(len(t))
-    v = np.gradient(q, t)
-    return v, np.gradient(v, t)
+def _runs(t: np.ndarray) -> list[np.ndarray]:
+    """Split route samples into their playbacks (index runs): a pause or a restart parts them."""
+    steps = np.diff(t)
+    return np.split(np.arange(len(t)), np.flatnonzero((steps <= 0.0) | (steps > 0.1)) + 1)
 
 
-def virtual_playback(data: Path, plant: Path, route: str,
-                     work: Path) -> tuple[dict[str, Any], dict[int, dict[str, float]]]:
-    """Play the route once on the embedded simulator; return its report and tracking lag."""
-    folder = work / "virtual"
-    run_child("armreg playback (virtual time)", _armreg(
-        "playback", "--data", str(data), "--log-dir", str(folder), "--route", route,
-        "--plant", str(plant)), work / "virtual.out")
-    with SessionLogFile(session_logs(folder)[-1]) as log:
-        reports = playback_reports(log)
-        lag = tracking_lag(log)
+def _velocity(t: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """Return dq/dt by differences within each playback (0 where one has under 3 samples)."""
+    return np.concatenate([np.gradient(q[run], t[run]) if len(run) > 2 else np.zeros(len(run))
+                           for run in _runs(t)])
+
+
+def _within(times: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Return which of ``times`` fall inside a playback's run of samples ``t``."""
+    inside = np.zeros(len(times), dtype=bool)
+    for run in _runs(t):
+        inside |= (times >= t[run[0]]) & (times <= t[run[-1]])
+    return inside
+
+
+def true_tracking(times: np.ndarray, true_deg: np.ndarray, reference_t: np.ndarray,
+                  reference_deg: np.ndarray) -> dict[str, float]:
+    """Return the host's reference against the true angle, at the truth's ``times``, s.
+
+    The reference (the host's ``/playback/tracking`` route samples, every 2 ms) is taken
+    between samples linearly, only inside a playback. The encoder floors, so a loop that
+    holds its reading on the reference holds the true angle half a count above it: the mean
+    is given apart (``mean_deg``), and the RMS about it (``rms_about_mean_deg``) beside the
+    whole (``rms_deg``).
+    """
+    inside = _within(times, reference_t)
+    error = np.interp(times[inside], reference_t, reference_deg) - true_deg[inside]
+    return {"samples": int(inside.sum()), "rms_deg": float(np.sqrt(np.mean(error ** 2))),
+            "mean_deg": float(error.mean()), "rms_about_mean_deg": float(error.std())}
+
+
+def route_references(log: SessionLogFile) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Return per joint the host's route-stage reference samples: times, s, and angles, deg."""
+    samples: dict[int, list[tuple[float, float]]] = {}
+    for message in log.messages(["/playback/tracking"]):
+        d = message.data
+        if d["stage"] == "route":
+            samples.setdefault(d["node_id"], []).append((d["t"], d["reference_deg"]))
+    return {n: (np.array([r[0] for r in rows]), np.array([r[1] for r in rows]))
+            for n, rows in sorted(samples.items())}
+
+
+def virtual_playback(data: Path, plant: Path, route: str, work: Path) -> dict[str, Any]:
+    """Play the route once on the embedded simulator, as ``armreg playback`` does.
+
+    Returns its report, its tracking lag and its true tracking at every drive tick of the
+    route (the embedded simulator keeps the true angle of each).
+    """
+    from armreg_embedded.phases import load_all
+    from armreg_embedded.session import DataPaths, Session
+    from armreg_embedded.simulator import open_embedded
+
+    load_all()
+    connection = open_embedded(plant)
+    with connection, Session(connection, DataPaths(
+            data / "profile.json", data / "routes", work / "virtual")) as session:
+        session.start()
+        playback = PlaybackRunner(session)
+        playback.select(route)
+        DesignRunner(session).load_gains()
+        playback.run()
+        path = session.close()
+        with SessionLogFile(path) as log:
+            reports = playback_reports(log)
+            references = route_references(log)
+            lag = tracking_lag(log)
+        truth = {}
+        for index, (node, (t, reference)) in enumerate(references.items()):
+            ticks = np.arange(np.ceil(t[0] / LOOP_PERIOD), np.floor(t[-1] / LOOP_PERIOD) + 1)
+            at = ticks * LOOP_PERIOD
+            truth[node] = true_tracking(at, connection.true_angles(index, at), t, reference)
     if not reports:
-        raise RuntimeError(f"the virtual-time playback logged no report (see {folder})")
-    return reports[-1], lag
+        raise RuntimeError(f"the virtual-time playback logged no report (see {path})")
+    return {"report": reports[-1], "lag": lag, "truth": truth}
+
+
+def realtime_truth(log: SessionLogFile, truth: SessionLogFile) -> dict[int, dict[str, Any]]:
+    """Return per joint the true tracking and the set-points' delivery, from the two logs.
+
+    The true tracking is :func:`true_tracking` at the ground truth's samples. The delivery
+    compares the host's reference with the reference the drive's law followed at its last
+    tick, a loop period before the sample (``reference_deg``): how late (``lag_s``, fitted
+    as ``lag * v + bias``) and how unevenly (``jitter_rms_deg``, what the fit leaves) the
+    host's path reached the drive.
+    """
+    origin = int(log.meta("armreg")["time_origin_ns"])
+    samples = list(truth.messages(["/sim/truth"]))
+    times = (np.array([m.log_time for m in samples], dtype=float) - origin) / 1e9
+    result: dict[int, dict[str, Any]] = {}
+    for index, (node, (t, reference)) in enumerate(route_references(log).items()):
+        joints = [m.data["joints"][index] for m in samples]
+        angle = np.array([j["angle_deg"] for j in joints])
+        law = np.array([np.nan if j["reference_deg"] is None else j["reference_deg"]
+                        for j in joints])
+        at = times - LOOP_PERIOD
+        keep = np.isfinite(law) & _within(at, t)
+        error = np.interp(at[keep], t, reference) - law[keep]
+        fit = np.c_[np.interp(at[keep], t, _velocity(t, reference)), np.ones(int(keep.sum()))]
+        coef, *_ = np.linalg.lstsq(fit, error, rcond=None)
+        result[node] = {"true": true_tracking(times, angle, t, reference), "delivery": {
+            "lag_s": float(coef[0]),
+            "jitter_rms_deg": float(np.sqrt(np.mean((error - fit @ coef) ** 2)))}}
+    return result
 
 
 # -- the host mode: one session playing the route back for a while --------------------------
@@ -617,7 +706,7 @@ def measure(data: Path, plant: Path, route: str, seconds: float, work: Path,
             playback_s=sum(p.duration_s for p in phases(log) if p.state == "PLAYBACK"),
             cycle=host_cycle(log, sent), heartbeat=heartbeat(sent),
             watchdog=watchdog_trips(truth, log), reports=len(reports),
-            rms=pooled_rms(reports), lag=tracking_lag(log),
+            rms=pooled_rms(reports), lag=tracking_lag(log), truth=realtime_truth(log, truth),
             warnings=[m.data["message"] for m in log.messages(["/log"])
                       if m.data["level"] >= 3][:10])
     if host.usage.returncode != 0:
@@ -692,6 +781,17 @@ def summary_text(result: dict[str, Any]) -> str:
                     [[n, 1e6 * virtual_lag[n]["lag_s"] if n in virtual_lag else None,
                       1e6 * r["lag_s"], r["rms_deg"], r["rms_without_lag_deg"]]
                      for n, r in lag.items()])]
+    truth, virtual_truth = rt["truth"], result["virtual_truth"]
+    lines += ["the host's reference against the true angle (ground truth; its mean is the "
+              "encoder's floor, half a count):", table(
+                  ["joint", "virtual RMS deg", "virtual mean deg", "real-time RMS deg",
+                   "real-time mean deg", "RMS about the mean, real / virtual",
+                   "set-point delivery lag us", "delivery jitter RMS deg"],
+                  [[n, virtual_truth[n]["rms_deg"], virtual_truth[n]["mean_deg"],
+                    r["true"]["rms_deg"], r["true"]["mean_deg"],
+                    r["true"]["rms_about_mean_deg"] / virtual_truth[n]["rms_about_mean_deg"],
+                    1e6 * r["delivery"]["lag_s"], r["delivery"]["jitter_rms_deg"]]
+                   for n, r in truth.items() if n in virtual_truth])]
     procs = rt["processes"]
     lines += ["processes (wait4; CPU share = user+sys CPU s / wall s):", table(
         ["process", "wall s", "CPU s", "CPU share", "peak RSS MB", "RSS start MB",
@@ -758,8 +858,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         result["demo"] = run_demo(folder, plant, args.steps, work)
         data = data or folder
     print("virtual-time playback …", flush=True)
-    report, result["virtual_lag"] = virtual_playback(data, plant, args.route, work)
-    result["virtual"] = {j["node_id"]: j["rms_deg"] for j in report["joints"]}
+    virtual = virtual_playback(data, plant, args.route, work)
+    result["virtual"] = {j["node_id"]: j["rms_deg"] for j in virtual["report"]["joints"]}
+    result["virtual_lag"], result["virtual_truth"] = virtual["lag"], virtual["truth"]
     seconds = 60.0 * args.soak if args.soak is not None else args.seconds
     print(f"real-time playback for {seconds:g} s …", flush=True)
     result["realtime"] = measure(data, plant, args.route, seconds, work, args.sample_period,
