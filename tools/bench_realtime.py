@@ -1,9 +1,7 @@
 """Benchmark issue 9's real-time figures: host and ``python -m firmware_sim`` in two processes.
 
-Virtual time first (fast): ``armreg demo`` identifies, designs and teaches on the embedded
-simulator (unless ``--data DIR`` holds a profile and the route already), and a session plays
-the route there once, as ``armreg playback`` does: the virtual-time RMS, and the true
-tracking from the simulator's ground truth. Then, in a network namespace
+First ``armreg demo`` identifies, designs and teaches on the embedded simulator (unless
+``--data DIR`` holds a profile and the route already). Then, in a network namespace
 made for the run (firmware_sim.netns; no multicast leaves it), ``python -m firmware_sim``
 serves the drives in real time on ``udp_multicast`` and a host process (this script's
 ``host`` mode: a session playing the route back again and again) runs for ``--seconds`` of
@@ -13,7 +11,8 @@ usage, ``/proc/<pid>/status``): host cycle period and gaps from the SETPOINT fra
 while streaming, heartbeat gaps against the drives' default watchdog timeout, watchdog
 trips, playback RMS against the virtual-time figure and how much of it is a time lag, the
 true tracking and how the set-points reached the drives (`/sim/truth`), CPU share and peak
-RSS per process.
+RSS per process. Last, a session plays the route once on the embedded simulator, as
+``armreg playback`` does: the virtual-time RMS, lag and true tracking to compare with.
 ``--soak MINUTES`` plays back for that long instead and fits a line to the RSS samples
 (MB per minute), ``--demo-rss`` also reports the demo's peak RSS and speed.
 
@@ -857,15 +856,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"armreg demo into {folder} …", flush=True)
         result["demo"] = run_demo(folder, plant, args.steps, work)
         data = data or folder
-    print("virtual-time playback …", flush=True)
-    virtual = virtual_playback(data, plant, args.route, work)
-    result["virtual"] = {j["node_id"]: j["rms_deg"] for j in virtual["report"]["joints"]}
-    result["virtual_lag"], result["virtual_truth"] = virtual["lag"], virtual["truth"]
     seconds = 60.0 * args.soak if args.soak is not None else args.seconds
     print(f"real-time playback for {seconds:g} s …", flush=True)
     result["realtime"] = measure(data, plant, args.route, seconds, work, args.sample_period,
                                  args.tolerance)
     result["load_average_after"] = os.getloadavg()
+    # After the real-time run: a child's peak RSS counts what its parent held when it forked.
+    print("virtual-time playback …", flush=True)
+    virtual = virtual_playback(data, plant, args.route, work)
+    result["virtual"] = {j["node_id"]: j["rms_deg"] for j in virtual["report"]["joints"]}
+    result["virtual_lag"], result["virtual_truth"] = virtual["lag"], virtual["truth"]
     print(summary_text(result))
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=2), encoding="utf-8")
