@@ -158,14 +158,19 @@ class Connection:
         One line for the operator and the log (interface, channel, or "embedded simulator").
     simulated : bool
         True for the embedded simulator.
+    queues_frames : bool
+        Frames sent together queue behind each other at the bitrate, as on a CAN wire (and
+        the embedded simulator's); False on a network bus such as python-can's
+        ``udp_multicast``, where each frame leaves when it is sent.
     """
 
     def __init__(self, bus: can.BusABC, clock: TimeBase, description: str,
-                 simulated: bool) -> None:
+                 simulated: bool, queues_frames: bool = True) -> None:
         self.bus = bus
         self.clock = clock
         self.description = description
         self.simulated = simulated
+        self.queues_frames = queues_frames
         self._closed = False
 
     def in_real_time(self) -> AbstractContextManager[None]:
@@ -196,6 +201,11 @@ class Connection:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+#: python-can interfaces that carry frames over a network, not a CAN wire: no arbitration,
+#: no bitrate, a frame leaves when it is sent.
+NETWORK_INTERFACES = frozenset({"udp_multicast"})
 
 
 class BusError(ArmregError, RuntimeError):
@@ -237,4 +247,5 @@ def _open(selection: BusSelection, paced: bool) -> Connection:
         raise BusError(f"cannot open bus {config.get('interface')!r} "
                        f"channel {config.get('channel')!r}: {exc}") from None
     return Connection(bus, RealTime(), f"{config.get('interface')} {config.get('channel')}",
-                      simulated=False)
+                      simulated=False,
+                      queues_frames=config.get("interface") not in NETWORK_INTERFACES)

@@ -52,6 +52,10 @@ FRAME_TIME = protocol.frame_bits(8) / protocol.bitrate()
 
 #: Frames closer than this to back-to-back count as one burst (time-stamp resolution), s.
 BURST_GAP = 5e-6
+#: On a network bus the frames of a burst arrive as their sender sent them, tens of µs apart
+#: (not back to back at the bitrate): frames that arrive less than this apart count as one
+#: burst there, s. Well under the drives' loop period, which parts their bursts.
+NETWORK_BURST_GAP = 2.5e-4
 
 #: The host cycle runs this long after the drives' feedback ticks, s, so that its own frames
 #: and the drives' feedback (three FEEDBACK and at times three STATUS frames, 0.81 ms) never
@@ -286,6 +290,9 @@ class HostCycle:
         Returns the supervisor state value the heartbeat carries.
     owner : int or None
         This host's owner ID in its heartbeat (1–65535); a random one when None.
+    queues_frames : bool
+        The bus queues the frames of a cycle behind each other at the bitrate, as a CAN
+        wire does (:meth:`arrival_after`); False for a network bus.
 
     Attributes
     ----------
@@ -311,8 +318,14 @@ class HostCycle:
     """
 
     def __init__(self, bus: can.BusABC, clock: TimeBase, nodes: Sequence[NodeId],
-                 host_state: Callable[[], int], owner: int | None = None) -> None:
+                 host_state: Callable[[], int], owner: int | None = None,
+                 queues_frames: bool = True) -> None:
         self.bus = bus
+        self.queues_frames = queues_frames
+        # A burst's next frame arrives one frame time after the one before on a CAN wire,
+        # any time soon after it on a network.
+        self._burst_spacing, self._burst_gap = ((FRAME_TIME, BURST_GAP) if queues_frames
+                                                else (0.0, NETWORK_BURST_GAP))
         self.owner = owner if owner is not None else 1 + secrets.randbelow(65535)
         self.other_hosts: dict[int, Seconds] = {}
         self.clock = clock
@@ -451,9 +464,8 @@ class HostCycle:
                 continue
             if self.error_counter:
                 self.error_counter -= 1
-            start = msg.timestamp - FRAME_TIME
-            if abs(start - self._last_rx) > BURST_GAP:
-                self._burst_start = start
+            if abs(msg.timestamp - self._burst_spacing - self._last_rx) > self._burst_gap:
+                self._burst_start = msg.timestamp - FRAME_TIME
             self._last_rx = msg.timestamp
             node = self._node_of.get(msg.arbitration_id)
             if node is not None:
@@ -497,14 +509,37 @@ class HostCycle:
         half = 0.5 * self.period
         self._anchor += PHASE_GAIN * ((due - self._anchor + half) % self.period - half)
 
+    def arrival_after(self, index: int) -> Seconds:
+        """Return when the ``index``-th set-point of a cycle (from 0) reaches its drive, s.
+
+        After the cycle's time: on a CAN wire behind the ones before it, one frame time
+        each; on a network bus one frame time whatever its place, each frame then shifted
+        along its velocity by how much later than the cycle's first it left
+        (:meth:`transmit`).
+        """
+        return (index + 1 if self.queues_frames else 1) * FRAME_TIME
+
     def transmit(self) -> None:
-        """Send the commanded set-points the policy calls for, then the heartbeat when due."""
+        """Send the commanded set-points the policy calls for, then the heartbeat when due.
+
+        A set-point is for when it reaches its drive (:meth:`arrival_after`). On a network
+        bus the frames of a cycle leave as fast as the host sends them, not at the wire's
+        pace: a frame is shifted along its velocity by how much later than the cycle's first
+        set-point it leaves.
+        """
         stream = self.policy is SendPolicy.STREAM
+        first_sent: Seconds | None = None
         for node, setpoint in self._commands.items():
             client = self.clients[node]
             if stream or client.setpoint != setpoint:
                 client.setpoint = setpoint
-                self.send(self._setpoint_frame(node, setpoint))
+                sent = setpoint
+                if not self.queues_frames:
+                    now = self.clock.now()
+                    first_sent = now if first_sent is None else first_sent
+                    sent = SetPoint(setpoint.position + setpoint.velocity * (now - first_sent),
+                                    setpoint.velocity, setpoint.voltage)
+                self.send(self._setpoint_frame(node, sent))
         if self.clock.now() >= self._next_heartbeat:
             self.send_heartbeat()
 

@@ -90,7 +90,8 @@ class DriveGroup:
         self.connection = connection
         self.clock = connection.clock
         self.nodes = tuple(nodes) if nodes is not None else protocol.drive_nodes()
-        self.cycle = HostCycle(connection.bus, self.clock, self.nodes, host_state)
+        self.cycle = HostCycle(connection.bus, self.clock, self.nodes, host_state,
+                               queues_frames=connection.queues_frames)
         self.clients = self.cycle.clients
         #: The drives' STATUS period, s.
         self.status_period = period("STATUS", self.nodes[0])

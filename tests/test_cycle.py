@@ -9,7 +9,14 @@ from types import ModuleType
 import can
 import pytest
 
-from armreg_embedded.cycle import REJECTIONS_KEPT, Feedback, HostCycle, SendPolicy, SetPoint
+from armreg_embedded.cycle import (
+    FRAME_TIME,
+    REJECTIONS_KEPT,
+    Feedback,
+    HostCycle,
+    SendPolicy,
+    SetPoint,
+)
 from dbc import protocol
 from dbc.protocol import FrameBuilder, RejectReason
 from dbc.timing import period
@@ -84,6 +91,35 @@ def test_streamed_set_points_go_out_once_per_cycle(
     assert len(sent) == 5 * len(NODES)
     assert [m.arbitration_id for m in sent[:3]] == [protocol.frame_id("SETPOINT", n)
                                                      for n in NODES]
+
+
+@pytest.mark.parametrize("queues_frames", [True, False], ids=["CAN wire", "network"])
+def test_a_set_point_is_for_when_it_reaches_its_drive(bench: ModuleType,
+                                                      queues_frames: bool) -> None:
+    bus, clock = bench.ScriptedBus(), bench.SteppedClock()
+    cycle = HostCycle(bus, clock, NODES, host_state=lambda: 3, queues_frames=queues_frames)
+    spacing = 180e-6  # the host's own time to send a frame, as the clock sees it
+    sent = bus.send
+    bus.send = lambda msg, timeout=None: (sent(msg), clock.wait_until(clock.t + spacing))
+    cycle.policy = SendPolicy.STREAM
+
+    def decide(now: float) -> bool:
+        cycle.command({n: SetPoint(10.0, 50.0) for n in NODES})  # 10 deg, moving at 50 deg/s
+        return False
+
+    cycle.once(decide)
+    checker = protocol.FrameChecker(protocol.frame_ids(NODES, ["HOST"]), cycle.owner)
+    positions = [checker.check(m).signals["position"]  # type: ignore[union-attr]
+                 for m in _sent(bus, "SETPOINT")]
+    # On a CAN wire the frames queue behind each other at the bitrate, whenever the host
+    # hands them over: planned for their place in the burst, they go out as commanded. On a
+    # network each leaves when it is sent: all are planned one frame time after the cycle
+    # and each goes along its velocity by how much later than the first it left.
+    assert [cycle.arrival_after(k) for k in range(3)] == (
+        [(k + 1) * FRAME_TIME for k in range(3)] if queues_frames else [FRAME_TIME] * 3)
+    expected = [10.0 + (0.0 if queues_frames else 50.0 * spacing * k) for k in range(3)]
+    assert positions == pytest.approx(expected, abs=1e-3)  # the DBC's position resolution
+    bus.shutdown()
 
 
 def test_set_points_on_change_go_out_only_when_they_change(
