@@ -357,6 +357,7 @@ class HostCycle:
         self._last_heard = dict.fromkeys(nodes, -math.inf)
         self._last_rx = -1.0
         self._burst_start = 0.0
+        self._burst_feedback: set[NodeId] = set()  # the drives whose feedback the burst has
         self._anchor: Seconds | None = None  # when cycles fall, modulo the period
         self._anchored_burst: Seconds | None = None
 
@@ -465,7 +466,7 @@ class HostCycle:
             if self.error_counter:
                 self.error_counter -= 1
             if abs(msg.timestamp - self._burst_spacing - self._last_rx) > self._burst_gap:
-                self._burst_start = msg.timestamp - FRAME_TIME
+                self._new_burst(msg.timestamp)
             self._last_rx = msg.timestamp
             node = self._node_of.get(msg.arbitration_id)
             if node is not None:
@@ -480,6 +481,12 @@ class HostCycle:
                 if int(result.signals["owner"]) != self.owner:
                     self.other_hosts[int(result.signals["owner"])] = msg.timestamp
             elif isinstance(result, Frame) and result.node_id in clients:
+                if result.kind == "FEEDBACK":
+                    # A drive's next sample is the next tick's burst, however soon it came
+                    # (a network bus can hand two ticks' frames over back to back).
+                    if result.node_id in self._burst_feedback:
+                        self._new_burst(msg.timestamp)
+                    self._burst_feedback.add(result.node_id)
                 feedback = clients[result.node_id].digest(result, self._burst_start)
                 if feedback is not None:
                     if self._burst_start != self._anchored_burst:
@@ -487,6 +494,11 @@ class HostCycle:
                         self._follow(self._burst_start + CYCLE_PHASE)
                     for feedback_hook in feedback_hooks:
                         feedback_hook(result.node_id, feedback)
+
+    def _new_burst(self, arrival: Seconds) -> None:
+        """Start a burst with the frame that arrived at ``arrival``, s: sent a frame time before."""
+        self._burst_start = arrival - FRAME_TIME
+        self._burst_feedback.clear()
 
     def _failure(self, failure: BusFailedError) -> BusFailedError:
         """Return a bus failure to raise, told to the failure subscribers."""

@@ -122,6 +122,28 @@ def test_a_set_point_is_for_when_it_reaches_its_drive(bench: ModuleType,
     bus.shutdown()
 
 
+@pytest.mark.parametrize("queues_frames", [True, False], ids=["CAN wire", "network"])
+def test_feedback_is_stamped_with_its_burst_and_each_tick_has_its_own(
+        bench: ModuleType, queues_frames: bool) -> None:
+    bus, clock = bench.ScriptedBus(), bench.SteppedClock()
+    cycle = HostCycle(bus, clock, NODES, host_state=lambda: 3, queues_frames=queues_frames)
+    builder = FrameBuilder()
+    sampled: dict[int, list[float]] = {n: [] for n in NODES}
+    cycle.subscribe_feedback(lambda node, fb: sampled[node].append(fb.sampled))
+    # Two ticks' frames: back to back on the wire, one frame time apart each; on a network
+    # 30 us apart, and the second tick's handed over right after the first's (a backlog).
+    spacing = FRAME_TIME if queues_frames else 30e-6
+    ticks = (0.001, 0.001 + 3 * spacing + (0.001 if queues_frames else 30e-6))
+    for tick in ticks:
+        for k, frame in enumerate(bench.feedback_frames(builder, 0.0, 1.0)):
+            frame.timestamp = tick + FRAME_TIME + k * spacing
+            bus.inbox.append(frame)
+    cycle.once(lambda now: True)
+    for node in NODES:  # every drive's two samples: stamped with their own burst's start
+        assert sampled[node] == pytest.approx(list(ticks), abs=1e-9), node
+    bus.shutdown()
+
+
 def test_set_points_on_change_go_out_only_when_they_change(
         scripted: tuple[HostCycle, can.BusABC]) -> None:
     cycle, bus = scripted
