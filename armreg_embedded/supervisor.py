@@ -12,6 +12,7 @@ The allowed changes are the table :data:`TRANSITIONS`; :func:`mermaid` draws it.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import IntEnum
@@ -22,6 +23,9 @@ from transitions import EventData, Machine, MachineError
 from dbc import protocol
 from dbc.errors import ArmregError
 from dbc.typechecking import Seconds
+
+#: Supervisor state changes kept in memory, the latest (every one is logged as it is made).
+HISTORY_KEPT = 1000
 
 
 class SupervisorState(IntEnum):
@@ -210,8 +214,11 @@ class Supervisor:
 
     Attributes
     ----------
-    history : list of StateChange
-        Every change made, oldest first.
+    history : collections.deque of StateChange
+        The latest :data:`HISTORY_KEPT` changes, oldest first (the session log has them all):
+        a pendant left running for a shift does not grow with it.
+    changes : int
+        Changes made since the start.
     """
 
     #: Set by the Machine (its ``model_attribute``); read through :attr:`state`.
@@ -222,7 +229,8 @@ class Supervisor:
         self._facts = facts
         self._clock = clock
         self._on_change = on_change
-        self.history: list[StateChange] = []
+        self.history: deque[StateChange] = deque(maxlen=HISTORY_KEPT)
+        self.changes = 0
         # Not registered as a model (model=None): transitions would bind its own trigger
         # methods over the typed ones below. They fire the Machine's events on self instead.
         self._machine = Machine(
@@ -391,6 +399,7 @@ class Supervisor:
         change = StateChange(self._clock(), SupervisorState[event.transition.source],
                              self.state, event.event.name, event.kwargs["reason"])
         self.history.append(change)
+        self.changes += 1
         if self._on_change is not None:
             self._on_change(change)
 

@@ -13,6 +13,7 @@ import pytest
 
 from armreg_embedded import supervisor
 from armreg_embedded.supervisor import (
+    HISTORY_KEPT,
     StateChange,
     Supervisor,
     SupervisorState,
@@ -85,7 +86,7 @@ def _drive_to(sup: Supervisor, state: SupervisorState) -> None:
 
 def test_starts_idle_with_no_history(sup: Supervisor) -> None:
     assert sup.state is S.IDLE
-    assert sup.history == []
+    assert list(sup.history) == [] and sup.changes == 0
 
 
 def test_happy_path_records_every_change_with_its_reason(
@@ -96,20 +97,30 @@ def test_happy_path_records_every_change_with_its_reason(
     sup.playback("route 'pick' taught")
     sup.finish("playback done: rms 0.4 deg")
     assert sup.state is S.IDLE
-    assert sup.history == [
+    assert list(sup.history) == [
         StateChange(0.5, S.IDLE, S.IDENTIFY, "identify", "operator: start"),
         StateChange(1.0, S.IDENTIFY, S.DESIGN, "design", "identification done: 3 models"),
         StateChange(1.5, S.DESIGN, S.TEACH, "teach", "gains downloaded and verified"),
         StateChange(2.0, S.TEACH, S.PLAYBACK, "playback", "route 'pick' taught"),
         StateChange(2.5, S.PLAYBACK, S.IDLE, "finish", "playback done: rms 0.4 deg"),
     ]
-    assert reported == sup.history
+    assert reported == list(sup.history) and sup.changes == 5
+
+
+def test_the_history_keeps_the_latest_changes_and_counts_them_all(
+        sup: Supervisor, reported: list[StateChange]) -> None:
+    for k in range(HISTORY_KEPT):  # two changes each: twice what is kept
+        sup.identify(f"run {k}")
+        sup.finish(f"done {k}")
+    assert sup.changes == len(reported) == 2 * HISTORY_KEPT
+    assert list(sup.history) == reported[-HISTORY_KEPT:]
+    assert sup.history[-1].reason == f"done {HISTORY_KEPT - 1}"
 
 
 def test_on_change_is_optional(facts: FakeFacts) -> None:
     sup = Supervisor(facts, lambda: 7.0)
     sup.identify("go")
-    assert sup.history == [StateChange(7.0, S.IDLE, S.IDENTIFY, "identify", "go")]
+    assert list(sup.history) == [StateChange(7.0, S.IDLE, S.IDENTIFY, "identify", "go")]
 
 
 @pytest.mark.parametrize(("trigger", "fact", "why"), [
@@ -129,7 +140,7 @@ def test_guard_refuses_with_its_reason_and_changes_nothing(
         trigger, S.IDLE, why)
     assert str(refused.value) == f"refused: {trigger} from IDLE: {why}"
     assert sup.state is S.IDLE
-    assert sup.history == [] and reported == []
+    assert list(sup.history) == [] and reported == [] and sup.changes == 0
 
 
 def test_refusal_message_is_one_line_as_documented(sup: Supervisor, facts: FakeFacts) -> None:

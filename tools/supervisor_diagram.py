@@ -10,7 +10,7 @@ from pathlib import Path
 
 from armreg_embedded import supervisor
 from armreg_embedded.docgen import add_doc_arguments, shown, write_or_check
-from armreg_embedded.supervisor import Guard, SupervisorState
+from armreg_embedded.supervisor import HISTORY_KEPT, Guard, SupervisorState
 
 REPO = Path(__file__).resolve().parents[1]
 DOC_PATH = REPO / "docs" / "supervisor.md"
@@ -116,8 +116,9 @@ def render() -> str:
         "## Reasons", "",
         "Every trigger is fired with the reason it is fired (an operator's command, a phase "
         "done, the fault that was seen). Each change is recorded as a `StateChange` (time, "
-        "source, dest, trigger, reason) in the supervisor's history and passed to its "
-        "`on_change` callback, which logs it to the session's MCAP file. A repeated `fault` "
+        "source, dest, trigger, reason) in the supervisor's history (the latest "
+        f"{HISTORY_KEPT} are kept in memory) and passed to its `on_change` callback, which "
+        "logs it to the session's MCAP file. A repeated `fault` "
         "or `estop` records its new reason without changing state.", "",
         "A refused trigger raises `TransitionRefused` and changes nothing; its message is one "
         "line, the guard's reason or `not allowed from STATE` when the table has no "

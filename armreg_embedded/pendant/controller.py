@@ -627,12 +627,14 @@ class PendantController:
             self.view = replace(self.view, log=tuple(self._log), reason=self.error or "starting")
             return
         now = session.clock.now()
-        history = session.supervisor.history
+        supervisor = session.supervisor
+        history = supervisor.history
         cycle = session.drives.cycle
-        for change in history[self._seen_changes:]:
+        unseen = min(supervisor.changes - self._seen_changes, len(history))
+        for change in list(history)[len(history) - unseen:]:
             if change.dest in (SupervisorState.FAULT, SupervisorState.ESTOP):
                 self._fault = f"{change.dest.name}: {change.reason}"
-        self._seen_changes = len(history)
+        self._seen_changes = supervisor.changes
         self.view = PendantView(
             time=now, state=session.supervisor.state,
             reason=history[-1].reason if history else "session started",
