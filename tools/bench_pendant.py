@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the teach with and without the screen and print the figures."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--size", default="80x24", help="screen, columns x rows (80x24)")
-    parser.add_argument("--json", type=Path, help="also write the figures here ('-': stdout)")
+    parser.add_argument("--json", type=Path, help="also write the figures to this file")
     args = parser.parse_args(argv)
     columns, rows = (int(part) for part in args.size.split("x"))
     with tempfile.TemporaryDirectory() as root, \
@@ -80,11 +80,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{figures['session_speed']:.2f}x real time beside it, "
           f"{figures['session_speed_alone']:.2f}x alone")
     if args.json is not None:
-        text = json.dumps(figures, indent=2)
-        if str(args.json) == "-":
-            print(text)
-        else:
-            args.json.write_text(text + "\n")
+        args.json.write_text(json.dumps(figures, indent=2) + "\n", encoding="utf-8")
     return 0
 
 
