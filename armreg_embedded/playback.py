@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.signal import savgol_filter
 
-from armreg_embedded.cycle import FRAME_TIME, Feedback, SetPoint
+from armreg_embedded.cycle import Feedback, SetPoint
 from armreg_embedded.defaults import PATH_TOLERANCE
 from armreg_embedded.route import Route
 from dbc.errors import ArmregError
@@ -299,28 +299,27 @@ class Playback:
         Joints in route column order.
     models : dict or None
         Per joint, the model for feed-forward; None plays without feed-forward.
+    arrivals : sequence of float
+        Per joint, when its set-point reaches the drive after the cycle's time, s
+        (``HostCycle.arrival_after``: on a CAN wire behind the joints' before it).
     tolerance : float
         Path tolerance, deg.
     feedforward_lead : float
         How far ahead of a set-point its feed-forward is taken, s: half the time the drive
         holds it (half a set-point period plus half a control period).
-    arrivals : sequence of float or None
-        Per joint, when its set-point reaches the drive after the cycle's time, s
-        (``HostCycle.arrival_after``); None for a CAN wire's, behind the joints before it.
     """
 
     def __init__(self, route: Route, trajectory: Trajectory, approach_move: Trajectory,
                  nodes: Sequence[NodeId], models: Mapping[NodeId, FeedforwardModel] | None,
-                 tolerance: float = PATH_TOLERANCE, feedforward_lead: float = 0.0,
-                 arrivals: Sequence[float] | None = None) -> None:
+                 arrivals: Sequence[float], tolerance: float = PATH_TOLERANCE,
+                 feedforward_lead: float = 0.0) -> None:
         self.route = route
         self.trajectory = trajectory
         self.nodes = tuple(nodes)
         self.models = models
         self.tolerance = tolerance
         self.feedforward_lead = feedforward_lead
-        self.arrivals = tuple(arrivals) if arrivals is not None else tuple(
-            (k + 1) * FRAME_TIME for k in range(len(self.nodes)))
+        self.arrivals = tuple(arrivals)
         self.stage = Stage.APPROACH
         self._moves = {Stage.APPROACH: approach_move, Stage.ROUTE: trajectory}
         self._route_start = float(route.t[0])  # read every sample: a float, not numpy's
@@ -392,8 +391,9 @@ class Playback:
                 q = self.trajectory.q[-1]
                 setpoints[node] = SetPoint(float(q[k]))
                 continue
-            # The frame reaches the drive after the frames before it in this cycle's burst
-            # (on a CAN wire); from then on the drive runs on with the set-point's velocity.
+            # The set-point is for when its frame reaches the drive (on a CAN wire after the
+            # frames before it in this cycle's burst); from then on the drive runs on with
+            # the set-point's velocity.
             rate = self._clock.rate
             arrival = tau + rate * self.arrivals[k]
             q, v, _ = move.sample_joint(arrival, k)

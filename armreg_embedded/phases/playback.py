@@ -107,8 +107,8 @@ class PlaybackRunner(PhaseRunner):
         move = approach([s.position(n) for n in nodes], route.q[0], limits, cycle.period)
         models = {n: self._feedforward_model(n) for n in nodes} if feedforward else None
         lead = 0.5 * cycle.period + 0.5 / s.limits[nodes[0]].loop_hz
-        run = Playback(route, trajectory, move, nodes, models, tolerance, lead,
-                       [cycle.arrival_after(k) for k in range(len(nodes))])
+        run = Playback(route, trajectory, move, nodes, models,
+                       [cycle.arrival_after(k) for k in range(len(nodes))], tolerance, lead)
 
         def track(node: NodeId, feedback: Feedback) -> None:
             sample = run.observe(node, feedback)
