@@ -287,15 +287,9 @@ def tracking_lag(log: SessionLogFile) -> dict[int, dict[str, float]]:
     ``lag_s`` and the RMS left once the fitted lag is taken out (``rms_without_lag_deg``),
     beside the RMS (``rms_deg``) of the same samples.
     """
-    samples: dict[int, list[tuple[float, float, float]]] = {}
-    for message in log.messages(["/playback/tracking"]):
-        d = message.data
-        if d["stage"] == "route":
-            samples.setdefault(d["node_id"], []).append(
-                (d["t"], d["reference_deg"] - d["position_deg"], d["reference_deg"]))
     lags = {}
-    for node, rows in sorted(samples.items()):
-        t, error, reference = np.array(rows).T
+    for node, (t, reference, position) in route_samples(log).items():
+        error = reference - position
         v = _velocity(t, reference)
         acc = _velocity(t, v)
         fit = np.c_[v, acc, np.ones(len(v))]
@@ -342,15 +336,19 @@ def true_tracking(times: np.ndarray, true_deg: np.ndarray, reference_t: np.ndarr
             "mean_deg": float(error.mean()), "rms_about_mean_deg": float(error.std())}
 
 
-def route_references(log: SessionLogFile) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """Return per joint the host's route-stage reference samples: times, s, and angles, deg."""
-    samples: dict[int, list[tuple[float, float]]] = {}
+def route_samples(log: SessionLogFile) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Return per joint the host's route-stage tracking samples (``/playback/tracking``).
+
+    Their times, s, the references and the positions, deg, each an array.
+    """
+    samples: dict[int, list[tuple[float, float, float]]] = {}
     for message in log.messages(["/playback/tracking"]):
         d = message.data
         if d["stage"] == "route":
-            samples.setdefault(d["node_id"], []).append((d["t"], d["reference_deg"]))
-    return {n: (np.array([r[0] for r in rows]), np.array([r[1] for r in rows]))
-            for n, rows in sorted(samples.items())}
+            samples.setdefault(d["node_id"], []).append(
+                (d["t"], d["reference_deg"], d["position_deg"]))
+    return {n: (t, reference, position) for n, (t, reference, position) in
+            ((n, np.array(rows).T) for n, rows in sorted(samples.items()))}
 
 
 def virtual_playback(data: Path, plant: Path, route: str, work: Path) -> dict[str, Any]:
@@ -375,10 +373,10 @@ def virtual_playback(data: Path, plant: Path, route: str, work: Path) -> dict[st
         path = session.close()
         with SessionLogFile(path) as log:
             reports = playback_reports(log)
-            references = route_references(log)
+            references = route_samples(log)
             lag = tracking_lag(log)
         truth = {}
-        for index, (node, (t, reference)) in enumerate(references.items()):
+        for index, (node, (t, reference, _)) in enumerate(references.items()):
             ticks = np.arange(np.ceil(t[0] / LOOP_PERIOD), np.floor(t[-1] / LOOP_PERIOD) + 1)
             at = ticks * LOOP_PERIOD
             truth[node] = true_tracking(at, connection.true_angles(index, at), t, reference)
@@ -400,7 +398,7 @@ def realtime_truth(log: SessionLogFile, truth: SessionLogFile) -> dict[int, dict
     samples = list(truth.messages(["/sim/truth"]))
     times = (np.array([m.log_time for m in samples], dtype=float) - origin) / 1e9
     result: dict[int, dict[str, Any]] = {}
-    for index, (node, (t, reference)) in enumerate(route_references(log).items()):
+    for index, (node, (t, reference, _)) in enumerate(route_samples(log).items()):
         joints = [m.data["joints"][index] for m in samples]
         angle = np.array([j["angle_deg"] for j in joints])
         law = np.array([np.nan if j["reference_deg"] is None else j["reference_deg"]
