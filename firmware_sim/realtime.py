@@ -63,20 +63,19 @@ TRUTH_SCHEMA: dict[str, Any] = {
 }
 
 
-def truth_message(rack: DriveRack, truth: TruthRecorder, since: float,
-                  now: float) -> dict[str, Any]:
+def truth_message(rack: DriveRack, since: float, now: float) -> dict[str, Any]:
     """Return the ground truth of every joint as one ``armreg.SimTruth`` message.
 
     The joints' state is the arm's at its next tick (``rack.next_tick``), which it has been
-    moved on to; ``truth`` holds the angles at every tick up to ``now``, s: their range since
-    ``since`` and the angle at the next tick go with the sample (a joint hunting across an
-    encoder count can cross it and come back between two samples, and a host's reading is
-    judged against what the encoder read). ``reference_deg`` is the reference each drive's
-    position law followed at its last tick, None while the law does not run.
+    moved on to; the rack's truth recorder holds the angles at every tick up to ``now``, s:
+    their range since ``since`` and the angle at the next tick go with the sample (a joint
+    hunting across an encoder count can cross it and come back between two samples, and a
+    host's reading is judged against what the encoder read). ``reference_deg`` is the
+    reference each drive's position law followed at its last tick, None while it does not run.
     """
     ranges = []
     for index, joint in enumerate(rack.joints):
-        ticks = truth.angle_range(index, since, now)
+        ticks = rack.truth.angle_range(index, since, now) if rack.truth is not None else None
         angle = joint.angle_deg
         ranges.append((angle, angle) if ticks is None
                       else (min(ticks[0], angle), max(ticks[1], angle)))
@@ -104,10 +103,9 @@ def run_realtime(rack: DriveRack, bus: can.BusABC, duration: float | None = None
     origin_ns, start = time.time_ns(), time.monotonic()
     log = McapLog(truth_log, time_origin_ns=origin_ns, profile="armreg") \
         if truth_log is not None else None
-    # Every tick's angles, for their range between samples; a second's worth is plenty.
-    truth = TruthRecorder(len(rack.joints), keep_seconds=1.0)
     if log is not None:
-        rack.truth = truth
+        # Every tick's angles, for their range between samples; a second's worth is plenty.
+        rack.truth = TruthRecorder(len(rack.joints), keep_seconds=1.0)
         major, minor, patch = FIRMWARE_VERSION
         log.metadata("armreg-sim", {
             "firmware_version": f"{major}.{minor}.{patch}", "dbc_sha256": protocol.dbc_sha256(),
@@ -131,7 +129,7 @@ def run_realtime(rack: DriveRack, bus: can.BusABC, duration: float | None = None
                 # the sample is stamped with the time of the state it shows.
                 at = rack.next_tick
                 log.write(TRUTH_TOPIC, TRUTH_SCHEMA, at,
-                          truth_message(rack, truth, last_truth, now))
+                          truth_message(rack, last_truth, now))
                 next_truth, last_truth = now + TRUTH_PERIOD, at
     finally:
         if log is not None:

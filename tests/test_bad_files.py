@@ -221,7 +221,8 @@ KINDS: dict[str, Kind] = {
 
 _NOT_UTF8 = "cannot read: not UTF-8 text (byte 0xe5 at offset 4)"
 #: The weld seam cut at half its bytes ends inside the row after its last whole line.
-_CUT_ROW = WELD_SEAM.read_bytes()[:len(WELD_SEAM.read_bytes()) // 2].count(b"\n") + 1
+_SEAM = WELD_SEAM.read_bytes()
+_CUT_ROW = _SEAM[:len(_SEAM) // 2].count(b"\n") + 1
 _CUT_ROUTE = f"row {_CUT_ROW} has no line end: the file looks truncated"
 _PLANT = {"garbage": _NOT_UTF8,
           "truncated": "invalid TOML: Expected '=' after a key in a key/value pair",

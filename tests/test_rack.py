@@ -50,7 +50,7 @@ def test_a_truth_sample_shows_the_arm_at_its_next_tick_and_each_drives_reference
     host.run(0.3)
     rack = host.sim.rack
     assert rack.truth is not None
-    sample = truth_message(rack, rack.truth, host.sim.now - 0.01, host.sim.now)["joints"]
+    sample = truth_message(rack, host.sim.now - 0.01, host.sim.now)["joints"]
     # Drive 1's law follows the set-point (held: no velocity to run on); drive 2 is disabled.
     assert sample[0]["reference_deg"] == pytest.approx(start + 2.0)
     assert sample[1]["reference_deg"] is None

@@ -25,8 +25,8 @@ from armreg_embedded.profile import Profile, ProfileError
 from armreg_embedded.session import DataPaths, PhaseError, Session
 from armreg_embedded.simulator import EmbeddedConnection, open_embedded
 from armreg_embedded.supervisor import SupervisorState, TransitionRefused
-from dbc import protocol
 from dbc.protocol import DriveMode, PowerState
+from dbc.timing import watchdog_default
 from firmware_sim.arm import REPRESENTATIVE_POSE_DEG, MujocoArm
 from firmware_sim.plant import load_plant
 
@@ -300,7 +300,7 @@ def test_the_host_cycles_while_it_computes_on_a_clock_of_its_own(
         assert s.compute(threading.get_ident) == host and clock.now() == before
         # Time running on its own: a computation lasting three watchdog timeouts.
         monkeypatch.setattr(clock, "waits_for_host", False)
-        timeout = protocol.dbc_attribute("WatchdogDefault") / 1000.0
+        timeout = watchdog_default()
 
         def fit() -> int:
             given_up = time.monotonic() + 30.0  # the host not cycling leaves time still
