@@ -347,8 +347,11 @@ def route_samples(log: SessionLogFile) -> dict[int, tuple[np.ndarray, np.ndarray
         if d["stage"] == "route":
             samples.setdefault(d["node_id"], []).append(
                 (d["t"], d["reference_deg"], d["position_deg"]))
-    return {n: (t, reference, position) for n, (t, reference, position) in
-            ((n, np.array(rows).T) for n, rows in sorted(samples.items()))}
+    columns = {}
+    for node, rows in sorted(samples.items()):
+        t, reference, position = np.array(rows).T
+        columns[node] = (t, reference, position)
+    return columns
 
 
 def virtual_playback(data: Path, plant: Path, route: str, work: Path) -> dict[str, Any]:
