@@ -33,6 +33,7 @@ import can
 from armreg_embedded.connection import TimeBase
 from dbc import protocol
 from dbc.errors import ArmregError
+from dbc.parameters import PARAM_IDS
 from dbc.protocol import (
     DriveMode,
     FaultCode,
@@ -40,6 +41,7 @@ from dbc.protocol import (
     FrameBuilder,
     FrameChecker,
     ParamError,
+    ParamOperation,
     PowerState,
     Rejection,
     RejectReason,
@@ -84,6 +86,70 @@ ERROR_PASSIVE = 128
 #: network bus (or drives in another process) would otherwise jitter the cycle with them.
 PHASE_GAIN = 0.1
 
+#: The parameter id of a drive's feedback delay (DBC ``PARAM_REQUEST.param_id``).
+FEEDBACK_DELAY_ID = PARAM_IDS["feedback_delay"]
+#: On a network bus each drive's feedback delay is read again this often, s: it follows the
+#: load on the drive's side, which changes over seconds.
+FEEDBACK_DELAY_POLL = 1.0
+
+#: A drive's sample clock starts again after this many frames in a row that arrived more than
+#: half a period off it: the drive's feedback period is not the one the clock steps by.
+CLOCK_RESTART_MISSES = 8
+#: A restarted sample clock dates its first sample at least this long after the last, s.
+CLOCK_MIN_STEP = 1e-6
+
+
+class SampleClock:
+    """Dates one drive's feedback samples on its tick grid, from when they were sent.
+
+    On a network bus a frame arrives with the jitter of its sender's and the network's
+    scheduling (tens of µs). A drive samples on its own clock, every feedback period, and
+    counts its frames: the clock steps each sample by the counter's jump, one period each,
+    and follows the send times by :data:`PHASE_GAIN` per sample. A frame sent more than half
+    a period after its date (held up) is dated by the clock alone; one sent well before it,
+    or :data:`CLOCK_RESTART_MISSES` held-up ones in a row (another feedback period), start
+    the clock again from its send time, as does a jump the counter cannot tell (frames lost,
+    the drive restarted: :meth:`forget`). Dates never go back.
+
+    Parameters
+    ----------
+    period : float
+        The drive's feedback period, s.
+    """
+
+    def __init__(self, period: Seconds) -> None:
+        self.period = period
+        self._date = -math.inf
+        self._counter: int | None = None
+        self._misses = 0
+
+    def forget(self) -> None:
+        """Start again from the next frame: the drive may have restarted, its counter from 0."""
+        self._counter = None
+
+    def date(self, sent: Seconds, counter: int) -> Seconds:
+        """Return when the sample of a frame sent at ``sent``, s, was taken, s."""
+        last, self._counter = self._counter, counter
+        jump = 0 if last is None else (counter - last) % 16
+        if not 0 < jump <= FrameChecker.MAX_COUNTER_JUMP:
+            return self._restart(sent)
+        date = self._date + jump * self.period
+        error = sent - date
+        if abs(error) < 0.5 * self.period:
+            date += PHASE_GAIN * error
+            self._misses = 0
+        elif error < 0.0 or self._misses + 1 >= CLOCK_RESTART_MISSES:
+            return self._restart(sent)
+        else:
+            self._misses += 1
+        self._date = date
+        return date
+
+    def _restart(self, sent: Seconds) -> Seconds:
+        self._date = max(sent, self._date + CLOCK_MIN_STEP)
+        self._misses = 0
+        return self._date
+
 
 def first_tick_after(sent_at: float, tick_seen: float, loop_hz: float) -> float:
     """Return when a drive first acts on a frame the host sent at ``sent_at``, s.
@@ -127,8 +193,10 @@ class Feedback:
     t : float
         Reception time, s.
     sampled : float
-        When the drive took the sample, s: where the burst of frames it arrived in began on
-        the bus (drives send their feedback together, each waits for the ones before it).
+        When the drive took the sample, s: on a CAN wire where the burst of frames it arrived
+        in began on the bus (drives send their feedback together, each waits for the ones
+        before it), less the feedback delay of the burst's first drive; on a network bus its
+        drive's :class:`SampleClock`.
     position : float
         Joint angle at encoder resolution, deg.
     velocity : float
@@ -186,6 +254,9 @@ class DriveClient:
         Its VERSION signals.
     setpoint : SetPoint or None
         The set-point last sent to it; None since it last took its own position as one.
+    feedback_delay : float
+        How long after its sample its feedback leaves, s: its parameter ``feedback_delay``,
+        as last read.
     answers : dict
         Parameter answers by parameter id.
     """
@@ -200,13 +271,14 @@ class DriveClient:
     feedback: Feedback | None = None
     version: dict[str, int] | None = None
     setpoint: SetPoint | None = None
+    feedback_delay: float = 0.0
     answers: dict[int, ParamAnswer] = field(default_factory=dict)
 
-    def digest(self, frame: Frame, burst_start: float) -> Feedback | None:
-        """Take in a frame from this drive; return it as Feedback if it was one."""
+    def digest(self, frame: Frame, sampled: float) -> Feedback | None:
+        """Take in a frame from this drive; return it as Feedback (sampled at ``sampled``, s)."""
         s = frame.signals
         if frame.kind == "FEEDBACK":
-            self.feedback = Feedback(frame.timestamp, burst_start, s["position"],
+            self.feedback = Feedback(frame.timestamp, sampled, s["position"],
                                      s["velocity"], s["voltage"], bool(s["saturated"]))
             return self.feedback
         if frame.kind == "STATUS":
@@ -219,8 +291,10 @@ class DriveClient:
         elif frame.kind == "VERSION":
             self.version = {k: int(v) for k, v in s.items()}
         elif frame.kind == "PARAM_RESPONSE":
-            self.answers[int(s["param_id"])] = ParamAnswer(ParamError(int(s["error"])),
-                                                           s["value"])
+            answer = ParamAnswer(ParamError(int(s["error"])), s["value"])
+            self.answers[int(s["param_id"])] = answer
+            if int(s["param_id"]) == FEEDBACK_DELAY_ID and answer.error is ParamError.OK:
+                self.feedback_delay = answer.value
         return None
 
 
@@ -357,7 +431,13 @@ class HostCycle:
         self._last_heard = dict.fromkeys(nodes, -math.inf)
         self._last_rx = -1.0
         self._burst_start = 0.0
+        self._burst_delay = 0.0  # the feedback delay of the drive whose frame began the burst
         self._burst_feedback: set[NodeId] = set()  # the drives whose feedback the burst has
+        # On a network bus each drive's samples are dated by its clock, its delay read again.
+        self._sample_clocks = None if queues_frames else {
+            n: SampleClock(period("FEEDBACK", n)) for n in nodes}
+        self._delay_polls: collections.deque[NodeId] = collections.deque()
+        self._next_delay_poll = math.inf
         self._anchor: Seconds | None = None  # when cycles fall, modulo the period
         self._anchored_burst: Seconds | None = None
 
@@ -465,13 +545,15 @@ class HostCycle:
                 continue
             if self.error_counter:
                 self.error_counter -= 1
-            if abs(msg.timestamp - self._burst_spacing - self._last_rx) > self._burst_gap:
-                self._new_burst(msg.timestamp)
-            self._last_rx = msg.timestamp
             node = self._node_of.get(msg.arbitration_id)
+            if abs(msg.timestamp - self._burst_spacing - self._last_rx) > self._burst_gap:
+                self._new_burst(msg.timestamp, node)
+            self._last_rx = msg.timestamp
             if node is not None:
                 if msg.timestamp - self._last_heard[node] > self._restart_gap:
                     self._checker.resync(self._drive_ids[node])
+                    if self._sample_clocks is not None:
+                        self._sample_clocks[node].forget()
                 self._last_heard[node] = msg.timestamp
             result = self._checker.check(msg)
             if isinstance(result, Rejection):
@@ -481,13 +563,20 @@ class HostCycle:
                 if int(result.signals["owner"]) != self.owner:
                     self.other_hosts[int(result.signals["owner"])] = msg.timestamp
             elif isinstance(result, Frame) and result.node_id in clients:
+                client = clients[result.node_id]
+                sampled = self._burst_start - self._burst_delay
                 if result.kind == "FEEDBACK":
                     # A drive's next sample is the next tick's burst, however soon it came
                     # (a network bus can hand two ticks' frames over back to back).
                     if result.node_id in self._burst_feedback:
-                        self._new_burst(msg.timestamp)
+                        self._new_burst(msg.timestamp, result.node_id)
+                        sampled = self._burst_start - self._burst_delay
                     self._burst_feedback.add(result.node_id)
-                feedback = clients[result.node_id].digest(result, self._burst_start)
+                    if self._sample_clocks is not None:
+                        sampled = self._sample_clocks[result.node_id].date(
+                            msg.timestamp - client.feedback_delay,
+                            int(result.signals["counter"]))
+                feedback = client.digest(result, sampled)
                 if feedback is not None:
                     if self._burst_start != self._anchored_burst:
                         self._anchored_burst = self._burst_start
@@ -495,9 +584,14 @@ class HostCycle:
                     for feedback_hook in feedback_hooks:
                         feedback_hook(result.node_id, feedback)
 
-    def _new_burst(self, arrival: Seconds) -> None:
-        """Start a burst with the frame that arrived at ``arrival``, s: sent a frame time before."""
+    def _new_burst(self, arrival: Seconds, node: NodeId | None) -> None:
+        """Start a burst with ``node``'s frame that arrived at ``arrival``, s.
+
+        The frame was sent a frame time before; it left its drive that drive's feedback delay
+        after the sample.
+        """
         self._burst_start = arrival - FRAME_TIME
+        self._burst_delay = self.clients[node].feedback_delay if node in self.clients else 0.0
         self._burst_feedback.clear()
 
     def _failure(self, failure: BusFailedError) -> BusFailedError:
@@ -531,6 +625,25 @@ class HostCycle:
         """
         return (index + 1 if self.queues_frames else 1) * FRAME_TIME
 
+    def follow_feedback_delays(self) -> None:
+        """On a network bus, read each drive's feedback delay again every second from now.
+
+        Only once the drives follow this host: they refuse its requests before.
+        """
+        if self._sample_clocks is not None:
+            self._delay_polls = collections.deque(self.clients)
+            self._next_delay_poll = self.clock.now()
+
+    def _poll_feedback_delay(self, now: Seconds) -> None:
+        """Ask the next drive for its feedback delay, if it is due; the answer updates it."""
+        if now < self._next_delay_poll:
+            return
+        self._next_delay_poll = now + FEEDBACK_DELAY_POLL / len(self._delay_polls)
+        node = self._delay_polls[0]
+        self._delay_polls.rotate(-1)
+        self.send(self.build("PARAM_REQUEST", node, param_id=FEEDBACK_DELAY_ID,
+                             operation=ParamOperation.READ, value=0.0))
+
     def transmit(self) -> None:
         """Send the commanded set-points the policy calls for, then the heartbeat when due.
 
@@ -552,8 +665,10 @@ class HostCycle:
                     sent = SetPoint(setpoint.position + setpoint.velocity * (now - first_sent),
                                     setpoint.velocity, setpoint.voltage)
                 self.send(self._setpoint_frame(node, sent))
-        if self.clock.now() >= self._next_heartbeat:
+        now = self.clock.now()
+        if now >= self._next_heartbeat:
             self.send_heartbeat()
+        self._poll_feedback_delay(now)
 
     def send_heartbeat(self) -> None:
         """Send the heartbeat now; the next is due one heartbeat period later."""

@@ -16,6 +16,7 @@ from armreg_embedded.connection import Connection
 from armreg_embedded.cycle import HostCycle, SendPolicy, SendRefusedError
 from dbc import protocol
 from dbc.errors import ArmregError
+from dbc.parameters import PARAM_IDS
 from dbc.protocol import (
     DriveCommand,
     DriveMode,
@@ -55,9 +56,6 @@ class DriveError(ArmregError, RuntimeError):
     """A drive did not answer, answered with an error, or does not speak our protocol."""
 
 
-_PARAM_IDS = {name: pid for pid, name in protocol.value_table("PARAM_REQUEST", "param_id").items()}
-
-
 def param_id(name: str) -> int:
     """Return the DBC id of a drive parameter.
 
@@ -67,7 +65,7 @@ def param_id(name: str) -> int:
         If the DBC names no such parameter.
     """
     try:
-        return _PARAM_IDS[name]
+        return PARAM_IDS[name]
     except KeyError:
         raise DriveError(f"no drive parameter {name!r}") from None
 
@@ -169,7 +167,9 @@ class DriveGroup:
 
         First the host listens, sending nothing, for :data:`LISTEN_HEARTBEATS` heartbeat
         periods: a bus that already has a master is refused. Then its heartbeat makes the
-        drives follow it, and only then do its commands pass their CRC check.
+        drives follow it, and only then do its commands pass their CRC check. Last, each
+        drive's feedback delay is read: the host dates the drive's samples by it (on a
+        network bus it is read again every second, :meth:`HostCycle.follow_feedback_delays`).
 
         Raises
         ------
@@ -217,6 +217,9 @@ class DriveGroup:
         problem = self._other_owner()
         if problem is not None:
             raise DriveError(problem)
+        for node, client in self.clients.items():
+            client.feedback_delay = self.read_param(node, "feedback_delay")
+        self.cycle.follow_feedback_delays()
 
     def _listen(self, seconds: float) -> None:
         """Take in frames for a while, sending nothing."""

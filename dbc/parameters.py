@@ -78,7 +78,14 @@ PARAMETERS: dict[str, ParameterSpec] = {s.name: s for s in (
     ParameterSpec("hard_min", "deg", -math.inf, math.inf, writable=False),
     ParameterSpec("hard_max", "deg", -math.inf, math.inf, writable=False),
     ParameterSpec("rejected_frames", "1", 0.0, math.inf, 0.0, writable=False),
+    # How long after its sample the drive's FEEDBACK frame is handed to the bus, its mean
+    # over about the last second: the host dates the sample by it (docs/method.md).
+    ParameterSpec("feedback_delay", "s", 0.0, math.inf, 0.0, writable=False),
 )}
+
+#: Each parameter's id on the bus, by name (DBC ``PARAM_REQUEST.param_id``).
+PARAM_IDS = {name: pid for pid, name in protocol.value_table("PARAM_REQUEST", "param_id").items()}
+
 
 def parameter_table(supply: float, min_deg: float, max_deg: float,
                     counts_per_rev: float) -> dict[str, ParameterSpec]:

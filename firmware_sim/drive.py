@@ -32,7 +32,10 @@ from dbc.timing import period
 from firmware_sim.parameters import ParameterTable
 from firmware_sim.plant import DriveJoint
 
-FIRMWARE_VERSION = (1, 0, 0)
+FIRMWARE_VERSION = (1, 1, 0)
+
+#: The feedback delay is the mean over about this long, s (``DriveFirmware.feedback_sent``).
+FEEDBACK_DELAY_WINDOW = 1.0
 
 #: A set-point is extrapolated with its velocity for at most this long, s: beyond it the
 #: host has missed set-points and the drive holds rather than runs on.
@@ -100,6 +103,10 @@ class DriveFirmware:
     reference : float or None
         The reference the position law followed at the last tick, deg; None if it did not
         run (disabled, FREE or VOLTAGE mode, braking).
+    feedback_delay : float
+        How long after its sample a FEEDBACK frame was handed to the bus, s: the mean over
+        about the last second (parameter ``feedback_delay``); 0 where frames leave at their
+        tick, as on the embedded simulator's bus.
     """
 
     def __init__(self, joint: DriveJoint) -> None:
@@ -112,6 +119,8 @@ class DriveFirmware:
         self.owner = 0
         self.output_volts = 0.0
         self.reference: float | None = None
+        self.feedback_delay = 0.0
+        self._feedback_sent = 0
         self.position = 0.0
         self.velocity = 0.0
         self.saturated = False
@@ -354,6 +363,19 @@ class DriveFirmware:
         return saturate(-self.params.values["stop_gain"] * self.velocity, limit)
 
     # -- frames out -------------------------------------------------------------------------
+
+    def feedback_sent(self, sampled: float, sent: float) -> None:
+        """Note that a FEEDBACK frame of the sample at ``sampled`` left at ``sent``, s.
+
+        The mean follows about the last second of frames (the firmware's own timer would
+        measure it on a real drive); the first frame sets it.
+        """
+        delay = sent - sampled
+        self._feedback_sent += 1
+        share = max(self.params.values["feedback_period"] / FEEDBACK_DELAY_WINDOW,
+                    1.0 / self._feedback_sent)
+        self.feedback_delay += share * (delay - self.feedback_delay)
+        self.params.values["feedback_delay"] = self.feedback_delay
 
     def _due_frames(self, now: float) -> list[can.Message]:
         schedule = self._schedule

@@ -47,8 +47,7 @@ class EmbeddedSimulator:
         while self.rack.next_tick <= t:
             tick = self.rack.next_tick
             self._exchange(tick)
-            for msg in self.rack.tick_due(tick):
-                self._drive_port.send(msg)
+            self.rack.tick_due(tick, self._drive_port.send)
         self._exchange(t)
 
     def _exchange(self, t: float) -> None:

@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import bisect
 from array import array
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import can
 import numpy as np
 import numpy.typing as npt
 
+from dbc import protocol
 from dbc.protocol import DriveMode, PowerState
 from firmware_sim.arm import Arm, ArmJoint, build_arm
 from firmware_sim.drive import DriveFirmware
@@ -63,6 +64,9 @@ class DriveRack:
         self.truth: TruthRecorder | None = None
         self._led = False  # the hand has led the arm through a FREE drive
         self._next_tick = [0.0 for _ in self.drives]
+        # A plugged-in drive is a new one: frames find their drive by its place.
+        self._feedback_index = {protocol.frame_id("FEEDBACK", d.node_id): i
+                                for i, d in enumerate(self.drives)}
 
     @property
     def next_tick(self) -> float:
@@ -76,6 +80,15 @@ class DriveRack:
             if drive.node_id not in self.unplugged:
                 answers.extend(drive.receive(msg, now))
         return answers
+
+    def sent(self, frame: can.Message, at: float) -> None:
+        """Tell the drive whose FEEDBACK ``frame`` is that it left at ``at``, s.
+
+        The frame's time stamp is its sample's tick: the drive learns its feedback delay.
+        """
+        index = self._feedback_index.get(frame.arbitration_id)
+        if index is not None:
+            self.drives[index].feedback_sent(frame.timestamp, at)
 
     def unplug(self, node_id: int) -> None:
         """Cut a drive off the bus and its power (a cable pulled): it hears and says nothing."""
@@ -93,14 +106,14 @@ class DriveRack:
         if self.hand is not None and self.hand_started is None:
             self.hand_started = now
 
-    def tick_due(self, now: float) -> list[can.Message]:
-        """Run every drive tick due by ``now`` and the arm after each; return frames sent.
+    def tick_due(self, now: float, send: Callable[[can.Message], None]) -> None:
+        """Run every drive tick due by ``now`` and the arm after each; ``send`` their frames.
 
-        Each drive ticks on its own schedule; a tick reads the encoder and sets the output.
-        The arm then moves, all joints together, under every drive's output and the hand's
-        push until the next tick of any drive.
+        Each drive ticks on its own schedule; a tick reads the encoder, sets the output and
+        hands its frames to ``send`` at once, as a drive's firmware queues them. The arm then
+        moves, all joints together, under every drive's output and the hand's push until the
+        next tick of any drive.
         """
-        frames: list[can.Message] = []
         free = [d.state is PowerState.ENABLED and d.mode is DriveMode.FREE for d in self.drives]
         if self.hand is not None and self._led and not any(free):
             self.hand.grips = False  # the drives took the arm back: the operator lets go
@@ -110,7 +123,8 @@ class DriveRack:
                 if schedule[i] != t:
                     continue
                 if drive.node_id not in self.unplugged:
-                    frames.extend(drive.tick(t, self.joints[i].encoder_counts))
+                    for frame in drive.tick(t, self.joints[i].encoder_counts):
+                        send(frame)
                     if free[i]:
                         self.start_hand(t)
                         self._led = True
@@ -120,7 +134,6 @@ class DriveRack:
             # An unplugged drive has no power: its motor gets nothing.
             volts = [0.0 if d.node_id in self.unplugged else d.output_volts for d in self.drives]
             self.arm.step(volts, min(schedule) - t, [self._push(i, t) for i in range(len(volts))])
-        return frames
 
     def _push(self, index: int, t: float) -> float:
         if self.hand is None or self.hand_started is None:

@@ -50,12 +50,17 @@ TRUTH_SCHEMA: dict[str, Any] = {
                     "mode": {"type": "string"},
                     "fault": {"type": "string"},
                     "rejected_frames": {"type": "integer"},
+                    "feedback_delay_s": {"type": "number",
+                                         "description": "How long after its sample the "
+                                                        "drive's FEEDBACK left, its mean over "
+                                                        "about the last second"},
                     "plugged": {"type": "boolean",
                                 "description": "On the bus and powered (fault injection)"},
                 },
                 "required": ["node_id", "angle_deg", "angle_min_deg", "angle_max_deg",
                              "reference_deg", "velocity_dps", "applied_volts",
-                             "power_state", "mode", "fault", "rejected_frames", "plugged"],
+                             "power_state", "mode", "fault", "rejected_frames",
+                             "feedback_delay_s", "plugged"],
             },
         },
     },
@@ -84,7 +89,7 @@ def truth_message(rack: DriveRack, since: float, now: float) -> dict[str, Any]:
          "angle_min_deg": low, "angle_max_deg": high, "reference_deg": drive.reference,
          "velocity_dps": joint.velocity_dps, "applied_volts": joint.applied_volts,
          "power_state": drive.state.name, "mode": drive.mode.name, "fault": drive.fault.name,
-         "rejected_frames": drive.rejected_frames,
+         "rejected_frames": drive.rejected_frames, "feedback_delay_s": drive.feedback_delay,
          "plugged": drive.node_id not in rack.unplugged}
         for drive, joint, (low, high) in zip(rack.drives, rack.joints, ranges, strict=True)
     ]}
@@ -112,6 +117,11 @@ def run_realtime(rack: DriveRack, bus: can.BusABC, duration: float | None = None
             "plant": rack.plant.source,
             "joints": json.dumps([vars(j) for j in rack.plant.joints])})
     next_truth, last_truth = 0.0, -math.inf
+
+    def send(frame: can.Message) -> None:
+        bus.send(frame)
+        rack.sent(frame, time.monotonic() - start)
+
     try:
         while keep_running():
             now = time.monotonic() - start
@@ -122,8 +132,7 @@ def run_realtime(rack: DriveRack, bus: can.BusABC, duration: float | None = None
             if msg is not None:
                 for answer in rack.handle(msg, now):
                     bus.send(answer)
-            for frame in rack.tick_due(now):
-                bus.send(frame)
+            rack.tick_due(now, send)
             if log is not None and now >= next_truth:
                 # The arm has moved on to the next tick (the drives' outputs hold until it):
                 # the sample is stamped with the time of the state it shows.

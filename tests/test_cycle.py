@@ -7,18 +7,24 @@ from pathlib import Path
 from types import ModuleType
 
 import can
+import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from armreg_embedded.cycle import (
+    CLOCK_RESTART_MISSES,
+    FEEDBACK_DELAY_ID,
     FRAME_TIME,
     REJECTIONS_KEPT,
     Feedback,
     HostCycle,
+    SampleClock,
     SendPolicy,
     SetPoint,
 )
 from dbc import protocol
-from dbc.protocol import FrameBuilder, RejectReason
+from dbc.protocol import FrameBuilder, ParamError, ParamOperation, RejectReason
 from dbc.timing import period
 from tests.conftest import load_tool
 
@@ -122,26 +128,122 @@ def test_a_set_point_is_for_when_it_reaches_its_drive(bench: ModuleType,
     bus.shutdown()
 
 
-@pytest.mark.parametrize("queues_frames", [True, False], ids=["CAN wire", "network"])
-def test_feedback_is_stamped_with_its_burst_and_each_tick_has_its_own(
-        bench: ModuleType, queues_frames: bool) -> None:
+def test_feedback_on_a_can_wire_is_dated_by_its_burst_and_each_tick_has_its_own(
+        bench: ModuleType) -> None:
     bus, clock = bench.ScriptedBus(), bench.SteppedClock()
-    cycle = HostCycle(bus, clock, NODES, host_state=lambda: 3, queues_frames=queues_frames)
+    cycle = HostCycle(bus, clock, NODES, host_state=lambda: 3)
+    cycle.clients[NODES[0]].feedback_delay = 40e-6  # the first drive's frame leaves 40 us late
     builder = FrameBuilder()
     sampled: dict[int, list[float]] = {n: [] for n in NODES}
     cycle.subscribe_feedback(lambda node, fb: sampled[node].append(fb.sampled))
-    # Two ticks' frames: back to back on the wire, one frame time apart each; on a network
-    # 30 us apart, and the second tick's handed over right after the first's (a backlog).
-    spacing = FRAME_TIME if queues_frames else 30e-6
-    ticks = (0.001, 0.001 + 3 * spacing + (0.001 if queues_frames else 30e-6))
+    # Two ticks' frames, each burst back to back on the wire behind the first drive's, one
+    # frame time apart; the second burst right after the first (a backlog).
+    ticks = (0.001, 0.001 + 3 * FRAME_TIME + 0.001)
     for tick in ticks:
         for k, frame in enumerate(bench.feedback_frames(builder, 0.0, 1.0)):
-            frame.timestamp = tick + FRAME_TIME + k * spacing
+            frame.timestamp = tick + 40e-6 + (k + 1) * FRAME_TIME
             bus.inbox.append(frame)
     cycle.once(lambda now: True)
-    for node in NODES:  # every drive's two samples: stamped with their own burst's start
+    for node in NODES:  # every drive's two samples: its burst's start less the first's delay
         assert sampled[node] == pytest.approx(list(ticks), abs=1e-9), node
     bus.shutdown()
+
+
+def _network_feedback(bench: ModuleType, builder: FrameBuilder, tick: float,
+                      sent: list[float]) -> list[can.Message]:
+    """One sample's FEEDBACK of every drive, each sent (and so received) at ``sent``, s."""
+    frames = bench.feedback_frames(builder, tick, 1.0)
+    for frame, at in zip(frames, sent, strict=True):
+        frame.timestamp = at
+    return frames
+
+
+def test_feedback_on_a_network_is_dated_on_each_drives_clock(bench: ModuleType) -> None:
+    bus, clock = bench.ScriptedBus(), bench.SteppedClock()
+    cycle = HostCycle(bus, clock, NODES, host_state=lambda: 3, queues_frames=False)
+    delays = {1: 170e-6, 2: 190e-6, 3: 205e-6}  # as the drives report them, means
+    for node, delay in delays.items():
+        cycle.clients[node].feedback_delay = delay
+    builder = FrameBuilder()
+    sampled: dict[int, list[float]] = {n: [] for n in NODES}
+    cycle.subscribe_feedback(lambda node, fb: sampled[node].append(fb.sampled))
+    feedback_period = period("FEEDBACK", NODES[0])
+    rng = np.random.default_rng(7)
+    ticks = 0.0123 + feedback_period * np.arange(400)
+    jitter = rng.uniform(-50e-6, 50e-6, (len(ticks), len(NODES)))  # about each mean delay
+    stall = range(300, 303)  # three samples held up, then handed over together
+    for k, tick in enumerate(ticks):
+        if k in stall:
+            continue
+        handed = [*stall, k] if k == stall.stop else [k]
+        for place, index in enumerate(handed):  # the held ones 10 us apart, before this one
+            bus.inbox.extend(_network_feedback(bench, builder, ticks[index], [
+                tick + delays[n] + jitter[k, i] - 10e-6 * (len(handed) - 1 - place)
+                for i, n in enumerate(NODES)]))
+        cycle.once(lambda now: True)
+    for node in NODES:
+        dates = np.array(sampled[node])
+        raw_error = jitter[:, node - 1]
+        error = dates - ticks
+        assert np.all(np.diff(dates) > 0), node
+        # The clock follows the sends with a gain g per sample: of a white jitter of RMS s it
+        # keeps s * sqrt(g / (2 - g)), 0.23 s here; the stalled samples are dated by their
+        # counters, as if they had come on time.
+        settled = slice(50, None)
+        assert np.sqrt(np.mean(error[settled] ** 2)) < 0.35 * raw_error.std(), node
+        assert np.abs(error[list(stall)]).max() < 0.5 * np.abs(raw_error).max(), node
+        assert abs(error[settled].mean()) < 5e-6, node
+    bus.shutdown()
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(st.floats(0.0, 0.02), st.integers(1, 12)), min_size=1, max_size=80))
+def test_a_sample_clock_never_dates_a_sample_before_the_last(
+        sends: list[tuple[float, int]]) -> None:
+    """Whatever the gaps and the counter's jumps (lost frames, a restarted drive)."""
+    clock, sent, counter, last = SampleClock(period("FEEDBACK", NODES[0])), 0.0, 0, -1.0
+    for gap, jump in sends:
+        sent, counter = sent + gap, (counter + jump) % 16
+        date = clock.date(sent, counter)
+        assert date > last
+        last = date
+
+
+def test_a_sample_clock_told_another_period_starts_again_from_the_sends() -> None:
+    feedback_period = period("FEEDBACK", NODES[0])
+    clock = SampleClock(feedback_period)
+    sends = 1.5 * feedback_period * np.arange(60)  # the drive's period is half as long again
+    dates = np.array([clock.date(t, k % 16) for k, t in enumerate(sends)])
+    # Each run of frames the clock cannot follow ends after CLOCK_RESTART_MISSES of them.
+    restarts = np.flatnonzero(dates == sends)
+    assert np.all(np.diff(restarts) <= CLOCK_RESTART_MISSES + 1)
+
+
+def test_on_a_network_the_cycle_reads_each_drives_feedback_delay_every_second(
+        bench: ModuleType) -> None:
+    bus, clock = bench.ScriptedBus(), bench.SteppedClock()
+    cycle = HostCycle(bus, clock, NODES, host_state=lambda: 3, queues_frames=False)
+    _cycles(cycle, 20)
+    assert _sent(bus, "PARAM_REQUEST") == []  # not before the drives follow this host
+    cycle.follow_feedback_delays()
+    _cycles(cycle, int(2.0 / CYCLE))
+    checker = protocol.FrameChecker(protocol.frame_ids(NODES, ["HOST"]), cycle.owner)
+    asked = [checker.check(m) for m in _sent(bus, "PARAM_REQUEST")]
+    assert [(f.node_id, f.signals["param_id"]) for f in asked] == [  # type: ignore[union-attr]
+        (n, FEEDBACK_DELAY_ID) for n in NODES * 2]
+    drive = FrameBuilder()
+    bus.inbox.append(drive.build("PARAM_RESPONSE", 2, param_id=FEEDBACK_DELAY_ID,
+                                 operation=ParamOperation.READ, value=2.5e-4,
+                                 error=ParamError.OK))
+    cycle.once(lambda now: True)
+    assert cycle.clients[2].feedback_delay == pytest.approx(2.5e-4, rel=1e-6)  # a float32
+    bus.shutdown()
+
+    can_wire = HostCycle(bench.ScriptedBus(), bench.SteppedClock(), NODES, host_state=lambda: 3)
+    can_wire.follow_feedback_delays()  # a drive's delay on a CAN wire is its firmware's own
+    _cycles(can_wire, int(2.0 / CYCLE))
+    assert _sent(can_wire.bus, "PARAM_REQUEST") == []
+    can_wire.bus.shutdown()
 
 
 def test_set_points_on_change_go_out_only_when_they_change(

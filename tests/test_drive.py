@@ -9,6 +9,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
+from dbc.parameters import PARAM_IDS
 from dbc.protocol import (
     DriveCommand,
     DriveMode,
@@ -268,6 +269,26 @@ def test_parameter_writes_are_refused_with_their_error(make_host: Callable[..., 
     answer = host.last("PARAM_RESPONSE", 1).signals
     assert answer["error"] == ParamError.WRONG_STATE and answer["value"] == 1000.0
     assert host.sim.rack.drives[0].params["loop_rate"] == 1000.0
+
+
+def test_the_feedback_delay_is_the_mean_of_the_last_second_and_read_only(
+        make_host: Callable[..., BareHost]) -> None:
+    host = make_host()
+    drive = host.sim.rack.drives[0]
+    host.send("PARAM_REQUEST", 1, param_id=PARAM_IDS["feedback_delay"], operation=1, value=0.0)
+    host.run(0.01)
+    # On the embedded simulator's bus a frame leaves at its tick.
+    assert host.last("PARAM_RESPONSE", 1).signals["value"] == 0.0
+    feedback_period = drive.params["feedback_period"]
+    drive.feedback_sent(1.0, 1.0003)  # the first sets it
+    assert drive.params["feedback_delay"] == pytest.approx(3e-4)
+    for k in range(int(5.0 / feedback_period)):  # then five seconds at 100 us
+        drive.feedback_sent(2.0 + k * feedback_period, 2.0001 + k * feedback_period)
+    # A mean over about a second: what was before it has gone to exp(-5).
+    assert drive.params["feedback_delay"] == pytest.approx(1e-4 + 2e-4 * np.exp(-5.0), rel=0.02)
+    host.write_param(1, "feedback_delay", 0.0)
+    host.run(0.01)
+    assert host.last("PARAM_RESPONSE", 1).signals["error"] == ParamError.READ_ONLY
 
 
 def test_version_on_request(make_host: Callable[..., BareHost]) -> None:

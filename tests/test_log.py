@@ -209,7 +209,11 @@ def test_info_reads_the_simulators_ground_truth_log(tmp_path: Path) -> None:
         text = info_text(truth)
         assert [t.topic for t in truth.topics()] == ["/sim/truth"]
         stamps = np.array([m.log_time for m in truth.messages(["/sim/truth"])])
+        delays = [j["feedback_delay_s"] for m in truth.messages(["/sim/truth"])
+                  for j in m.data["joints"]][-3:]
     assert "armreg.SimTruth" in text and "not a supervisor session log" in text
+    # In real time a drive's feedback leaves after its tick: each has measured how long after.
+    assert all(0.0 < d < 0.1 for d in delays), delays
     # Each sample is stamped with the time of the state it shows, a drive tick (every 1 ms
     # from the simulator's start), not with when it was written.
     ticks = np.diff(stamps) / 1e6

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import re
 import sys
 from collections.abc import Sequence
@@ -16,6 +17,7 @@ from crccheck.crc import Crc8SaeJ1850
 
 from armreg_embedded.docgen import add_doc_arguments, shown, write_or_check
 from dbc import protocol
+from dbc.parameters import PARAM_IDS, PARAMETERS
 
 REPO = Path(__file__).resolve().parents[1]
 DBC_PATH = REPO / "dbc" / "armreg.dbc"
@@ -478,6 +480,27 @@ def _value_tables_section(all_groups: Sequence[Group]) -> list[str]:
     return lines
 
 
+def _parameters_section() -> list[str]:
+    """Return the parameter section: the table both sides share, units and write rules."""
+    rows = []
+    for name, spec in PARAMETERS.items():
+        # Where the default is the joint's, so is the range (parameter_table fills them in).
+        span = "the joint's" if spec.default is None else " … ".join(
+            ("∞" if b > 0 else "−∞") if math.isinf(b) else _num(b)
+            for b in (spec.minimum, spec.maximum))
+        rows.append([str(PARAM_IDS[name]), f"`{name}`", spec.unit, span,
+                     "the joint's" if spec.default is None else _num(spec.default),
+                     "yes" if spec.writable else "read-only",
+                     ", ".join(s.name for s in sorted(spec.locked_in)) or "—"])
+    return ["## Parameters", "",
+            "What `PARAM_REQUEST.param_id` names (`dbc/parameters.py`, the table the firmware "
+            "builds its own from and the host reads its clamps from). `feedback_delay` is how "
+            "long after its sample a drive's FEEDBACK left it, its mean over about the last "
+            "second: the host dates each sample by it (docs/method.md).", "",
+            *_table(["Id", "Parameter", "Unit", "Range", "Default", "Write", "Not written in"],
+                    rows), ""]
+
+
 def _attributes_section() -> list[str]:
     dbc = protocol.database().dbc
     assert dbc is not None  # a database loaded from a DBC always has its DBC specifics
@@ -556,7 +579,7 @@ def render(load: BusLoad | None = None) -> str:
     ]
     for group in all_groups:
         lines += _message_section(group)
-    lines += [*_value_tables_section(all_groups), *_attributes_section(),
+    lines += [*_value_tables_section(all_groups), *_parameters_section(), *_attributes_section(),
               *load_section(load or bus_load())]
     return "\n".join(lines).rstrip("\n") + "\n"
 
