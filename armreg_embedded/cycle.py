@@ -88,6 +88,9 @@ PHASE_GAIN = 0.1
 
 #: The parameter id of a drive's feedback delay (DBC ``PARAM_REQUEST.param_id``).
 FEEDBACK_DELAY_ID = PARAM_IDS["feedback_delay"]
+#: Share of each set-point's build-and-send time the host's mean of it takes in (network bus).
+HANDOVER_GAIN = 0.01
+
 #: On a network bus each drive's feedback delay is read again this often, s: it follows the
 #: load on the drive's side, which changes over seconds.
 FEEDBACK_DELAY_POLL = 1.0
@@ -438,6 +441,8 @@ class HostCycle:
             n: SampleClock(period("FEEDBACK", n)) for n in nodes}
         self._delay_polls: collections.deque[NodeId] = collections.deque()
         self._next_delay_poll = math.inf
+        self._decided = 0.0  # when the cycle's decision was taken, s: its set-points' time
+        self._handover = 0.0  # on a network bus, the mean time to build and send a frame, s
         self._anchor: Seconds | None = None  # when cycles fall, modulo the period
         self._anchored_burst: Seconds | None = None
 
@@ -618,12 +623,12 @@ class HostCycle:
     def arrival_after(self, index: int) -> Seconds:
         """Return when the ``index``-th set-point of a cycle (from 0) reaches its drive, s.
 
-        After the cycle's time: on a CAN wire behind the ones before it, one frame time
-        each; on a network bus one frame time whatever its place, each frame then shifted
-        along its velocity by how much later than the cycle's first it left
+        After the cycle's decision: on a CAN wire behind the ones before it, one frame time
+        each; on a network bus, where a frame arrives as it is sent, at once, each frame
+        then shifted along its velocity by how long after the decision it left
         (:meth:`transmit`).
         """
-        return (index + 1 if self.queues_frames else 1) * FRAME_TIME
+        return (index + 1) * FRAME_TIME if self.queues_frames else 0.0
 
     def follow_feedback_delays(self) -> None:
         """On a network bus, read each drive's feedback delay again every second from now.
@@ -648,23 +653,27 @@ class HostCycle:
         """Send the commanded set-points the policy calls for, then the heartbeat when due.
 
         A set-point is for when it reaches its drive (:meth:`arrival_after`). On a network
-        bus the frames of a cycle leave as fast as the host sends them, not at the wire's
-        pace: a frame is shifted along its velocity by how much later than the cycle's first
-        set-point it leaves.
+        bus a frame arrives as it is sent, not at the wire's pace: each is shifted along its
+        velocity by how long after the cycle's decision it leaves (the host's own time to
+        get there grows with the machine's load), the time to build and hand a frame over
+        taken as its mean over the frames before.
         """
         stream = self.policy is SendPolicy.STREAM
-        first_sent: Seconds | None = None
         for node, setpoint in self._commands.items():
             client = self.clients[node]
             if stream or client.setpoint != setpoint:
                 client.setpoint = setpoint
-                sent = setpoint
-                if not self.queues_frames:
-                    now = self.clock.now()
-                    first_sent = now if first_sent is None else first_sent
-                    sent = SetPoint(setpoint.position + setpoint.velocity * (now - first_sent),
-                                    setpoint.velocity, setpoint.voltage)
-                self.send(self._setpoint_frame(node, sent))
+                if self.queues_frames:
+                    self.send(self._setpoint_frame(node, setpoint))
+                    continue
+                # On its way once built and handed over: that takes as long as it took the
+                # frames before (the mean, measured here).
+                start = self.clock.now()
+                late = start - self._decided + self._handover
+                self.send(self._setpoint_frame(node, SetPoint(
+                    setpoint.position + setpoint.velocity * late, setpoint.velocity,
+                    setpoint.voltage)))
+                self._handover += HANDOVER_GAIN * (self.clock.now() - start - self._handover)
         now = self.clock.now()
         if now >= self._next_heartbeat:
             self.send_heartbeat()
@@ -705,7 +714,7 @@ class HostCycle:
         if self._estop_requested.is_set():
             self.send_estop()
         self.receive()
-        now = self.clock.now()
+        now = self._decided = self.clock.now()
         for hook in self._cycle_hooks:
             hook(now)
         if decide(now):

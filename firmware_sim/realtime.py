@@ -100,8 +100,9 @@ def run_realtime(rack: DriveRack, bus: can.BusABC, duration: float | None = None
                  keep_running: Callable[[], bool] = lambda: True) -> None:
     """Serve the bus in real time until ``duration`` s have passed or ``keep_running`` is false.
 
-    Frames are handled as they arrive; drive ticks run on schedule, catching up if the
-    process was held up. Waiting happens only in ``bus.recv``, never in control code.
+    Frames are handled at their reception time stamps; drive ticks run on schedule, catching
+    up if the process was held up. Waiting happens only in ``bus.recv``, never in control
+    code.
     """
     # The log's time line is the drives' own: Unix time of their t = 0, taken with it, so
     # that it lines up with a host's session log (starting the log's writer takes a while).
@@ -117,6 +118,7 @@ def run_realtime(rack: DriveRack, bus: can.BusABC, duration: float | None = None
             "plant": rack.plant.source,
             "joints": json.dumps([vars(j) for j in rack.plant.joints])})
     next_truth, last_truth = 0.0, -math.inf
+    origin, received = origin_ns / 1e9, 0.0  # a frame's Unix time stamp less origin: its time
 
     def send(frame: can.Message) -> None:
         bus.send(frame)
@@ -130,7 +132,12 @@ def run_realtime(rack: DriveRack, bus: can.BusABC, duration: float | None = None
             msg = bus.recv(timeout=max(0.0, rack.next_tick - now))
             now = time.monotonic() - start
             if msg is not None:
-                for answer in rack.handle(msg, now):
+                # A drive's CAN controller stamps a frame as it arrives: the drives take it at
+                # its reception, after the ticks that fell before it, however late this loop
+                # got to it (held up by a tick's work or the scheduler).
+                received = min(now, max(received, msg.timestamp - origin))
+                rack.tick_due(received, send)
+                for answer in rack.handle(msg, received):
                     bus.send(answer)
             rack.tick_due(now, send)
             if log is not None and now >= next_truth:

@@ -671,10 +671,18 @@ def rss_trend(samples: Sequence[tuple[float, float]], since: float) -> dict[str,
         return {"samples": 0}
     t = np.array([s[0] for s in kept])
     mb = np.array([s[1] for s in kept])
-    slope = float(np.polyfit((t - t[0]) / 60.0, mb, 1)[0]) if len(kept) > 2 else float("nan")
-    return {"samples": len(kept), "minutes": float((t[-1] - t[0]) / 60.0),
+    minutes = (t - t[0]) / 60.0
+    slope = float(np.polyfit(minutes, mb, 1)[0]) if len(kept) > 2 else float("nan")
+    # Start-up growth (the first playback's buffers) is not a leak: the slope after the first
+    # minute tells, and the RSS minute by minute shows its shape.
+    later = minutes >= 1.0
+    slope_later = (float(np.polyfit(minutes[later], mb[later], 1)[0]) if later.sum() > 2
+                   else float("nan"))
+    return {"samples": len(kept), "minutes": float(minutes[-1]),
             "start_mb": float(mb[0]), "end_mb": float(mb[-1]), "max_mb": float(mb.max()),
-            "slope_mb_per_min": slope}
+            "slope_mb_per_min": slope, "slope_after_first_minute_mb_per_min": slope_later,
+            "by_minute_mb": [float(mb[np.argmin(np.abs(minutes - m))])
+                             for m in range(int(minutes[-1]) + 1)]}
 
 
 def measure(data: Path, plant: Path, route: str, seconds: float, work: Path,
@@ -795,11 +803,16 @@ def summary_text(result: dict[str, Any]) -> str:
     procs = rt["processes"]
     lines += ["processes (wait4; CPU share = user+sys CPU s / wall s):", table(
         ["process", "wall s", "CPU s", "CPU share", "peak RSS MB", "RSS start MB",
-         "RSS end MB", "RSS slope MB/min", "samples"],
+         "RSS end MB", "RSS slope MB/min", "… after the first minute", "samples"],
         [[key, p["wall_s"], p["cpu_s"], p["cpu_share"], p["peak_rss_mb"],
           rt["rss"][key].get("start_mb"), rt["rss"][key].get("end_mb"),
-          rt["rss"][key].get("slope_mb_per_min"), rt["rss"][key].get("samples")]
+          rt["rss"][key].get("slope_mb_per_min"),
+          rt["rss"][key].get("slope_after_first_minute_mb_per_min"),
+          rt["rss"][key].get("samples")]
          for key, p in procs.items()])]
+    lines += [f"{key} RSS minute by minute, MB: "
+              + " ".join(f"{mb:.1f}" for mb in rt["rss"][key].get("by_minute_mb", []))
+              for key in procs]
     if "demo" in result:
         demo = result["demo"]
         lines += ["armreg demo (virtual time):", table(
