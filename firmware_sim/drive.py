@@ -103,10 +103,6 @@ class DriveFirmware:
     reference : float or None
         The reference the position law followed at the last tick, deg; None if it did not
         run (disabled, FREE or VOLTAGE mode, braking).
-    feedback_delay : float
-        How long after its sample a FEEDBACK frame was handed to the bus, s: the mean over
-        about the last second (parameter ``feedback_delay``); 0 where frames leave at their
-        tick, as on the embedded simulator's bus.
     """
 
     def __init__(self, joint: DriveJoint) -> None:
@@ -119,7 +115,6 @@ class DriveFirmware:
         self.owner = 0
         self.output_volts = 0.0
         self.reference: float | None = None
-        self.feedback_delay = 0.0
         self._feedback_sent = 0
         self.position = 0.0
         self.velocity = 0.0
@@ -143,6 +138,15 @@ class DriveFirmware:
     def loop_period(self) -> float:
         """Control loop period, s."""
         return 1.0 / self.params.values["loop_rate"]
+
+    @property
+    def feedback_delay(self) -> float:
+        """How long after its sample a FEEDBACK frame was handed to the bus, s.
+
+        The mean over about the last second (parameter ``feedback_delay``); 0 where frames
+        leave at their tick, as on the embedded simulator's bus.
+        """
+        return self.params.values["feedback_delay"]
 
     @property
     def rejected_frames(self) -> int:
@@ -370,12 +374,10 @@ class DriveFirmware:
         The mean follows about the last second of frames (the firmware's own timer would
         measure it on a real drive); the first frame sets it.
         """
-        delay = sent - sampled
+        values = self.params.values
         self._feedback_sent += 1
-        share = max(self.params.values["feedback_period"] / FEEDBACK_DELAY_WINDOW,
-                    1.0 / self._feedback_sent)
-        self.feedback_delay += share * (delay - self.feedback_delay)
-        self.params.values["feedback_delay"] = self.feedback_delay
+        share = max(values["feedback_period"] / FEEDBACK_DELAY_WINDOW, 1.0 / self._feedback_sent)
+        values["feedback_delay"] += share * (sent - sampled - values["feedback_delay"])
 
     def _due_frames(self, now: float) -> list[can.Message]:
         schedule = self._schedule
