@@ -569,18 +569,17 @@ class HostCycle:
                     self.other_hosts[int(result.signals["owner"])] = msg.timestamp
             elif isinstance(result, Frame) and result.node_id in clients:
                 client = clients[result.node_id]
-                sampled = self._burst_start - self._burst_delay
-                if result.kind == "FEEDBACK":
+                feedback_frame = result.kind == "FEEDBACK"
+                if feedback_frame:
                     # A drive's next sample is the next tick's burst, however soon it came
                     # (a network bus can hand two ticks' frames over back to back).
                     if result.node_id in self._burst_feedback:
                         self._new_burst(msg.timestamp, result.node_id)
-                        sampled = self._burst_start - self._burst_delay
                     self._burst_feedback.add(result.node_id)
-                    if self._sample_clocks is not None:
-                        sampled = self._sample_clocks[result.node_id].date(
-                            msg.timestamp - client.feedback_delay,
-                            int(result.signals["counter"]))
+                sampled = (self._sample_clocks[result.node_id].date(
+                    msg.timestamp - client.feedback_delay, int(result.signals["counter"]))
+                    if feedback_frame and self._sample_clocks is not None
+                    else self._burst_start - self._burst_delay)
                 feedback = client.digest(result, sampled)
                 if feedback is not None:
                     if self._burst_start != self._anchored_burst:
@@ -635,7 +634,7 @@ class HostCycle:
 
         Only once the drives follow this host: they refuse its requests before.
         """
-        if self._sample_clocks is not None:
+        if not self.queues_frames:
             self._delay_polls = collections.deque(self.clients)
             self._next_delay_poll = self.clock.now()
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import collections
 import enum
 import functools
+import itertools
 import math
 import threading
 import time
@@ -630,10 +631,12 @@ class PendantController:
         supervisor = session.supervisor
         history = supervisor.history
         cycle = session.drives.cycle
-        unseen = min(supervisor.changes - self._seen_changes, len(history))
-        for change in list(history)[len(history) - unseen:]:
+        # The changes since the last view, newest first: the latest fault or E-stop is shown.
+        for change in itertools.islice(reversed(history),
+                                       supervisor.changes - self._seen_changes):
             if change.dest in (SupervisorState.FAULT, SupervisorState.ESTOP):
                 self._fault = f"{change.dest.name}: {change.reason}"
+                break
         self._seen_changes = supervisor.changes
         self.view = PendantView(
             time=now, state=session.supervisor.state,
