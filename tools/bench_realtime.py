@@ -47,10 +47,12 @@ from armreg_embedded.logs.read import SessionLogFile, phases
 from armreg_embedded.phases.design import DesignRunner
 from armreg_embedded.phases.playback import PlaybackRunner
 from armreg_embedded.report import table
+from armreg_embedded.salvage import salvage
 from armreg_embedded.subparsers.common import add_bus_arguments, open_session
 from armreg_embedded.subparsers.demo import DEMO_ROUTE
 from dbc import protocol
 from dbc.drive_law import DEFAULT_LOOP_HZ
+from dbc.mcap_log import ACTIVE_SUFFIX
 from dbc.timing import period, watchdog_default
 from firmware_sim.netns import inside, network_namespace
 from firmware_sim.plant import DEFAULT_PLANT
@@ -266,9 +268,8 @@ def run_demo(folder: Path, plant: Path, steps: str | None, work: Path) -> dict[s
 
 def session_logs(folder: Path) -> list[Path]:
     """Return the finished session logs of a folder, recovering crashed sessions' leftovers."""
-    for leftover in sorted(folder.glob("*.mcap.active")):
-        subprocess.run(_armreg("log", "recover", str(leftover)), capture_output=True,
-                       check=False)
+    for leftover in sorted(folder.glob(f"*.mcap{ACTIVE_SUFFIX}")):
+        salvage(leftover)
     return sorted(folder.glob("*.mcap"))
 
 
@@ -277,8 +278,12 @@ def playback_reports(log: SessionLogFile) -> list[dict[str, Any]]:
     return log.records("/playback/report")
 
 
-def tracking_lag(log: SessionLogFile) -> dict[int, dict[str, float]]:
-    """Return per joint how much of the tracking error is a time lag, from ``/playback/tracking``.
+#: Per joint the route stage's tracking samples: times, s, references and positions, deg.
+RouteSamples = dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]
+
+
+def tracking_lag(samples: RouteSamples) -> dict[int, dict[str, float]]:
+    """Return per joint how much of the tracking error is a time lag, from :func:`route_samples`.
 
     Over the route stage of every playback, the error (reference - position) is fitted by
     least squares as ``lag * v + c2 * acc + bias``, with the reference's velocity and
@@ -288,7 +293,7 @@ def tracking_lag(log: SessionLogFile) -> dict[int, dict[str, float]]:
     beside the RMS (``rms_deg``) of the same samples.
     """
     lags = {}
-    for node, (t, reference, position) in route_samples(log).items():
+    for node, (t, reference, position) in samples.items():
         error = reference - position
         v = _velocity(t, reference)
         acc = _velocity(t, v)
@@ -336,7 +341,7 @@ def true_tracking(times: np.ndarray, true_deg: np.ndarray, reference_t: np.ndarr
             "mean_deg": float(error.mean()), "rms_about_mean_deg": float(error.std())}
 
 
-def route_samples(log: SessionLogFile) -> dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+def route_samples(log: SessionLogFile) -> RouteSamples:
     """Return per joint the host's route-stage tracking samples (``/playback/tracking``).
 
     Their times, s, the references and the positions, deg, each an array.
@@ -377,7 +382,7 @@ def virtual_playback(data: Path, plant: Path, route: str, work: Path) -> dict[st
         with SessionLogFile(path) as log:
             reports = playback_reports(log)
             references = route_samples(log)
-            lag = tracking_lag(log)
+        lag = tracking_lag(references)
         truth = {}
         for index, (node, (t, reference, _)) in enumerate(references.items()):
             ticks = np.arange(np.ceil(t[0] / LOOP_PERIOD), np.floor(t[-1] / LOOP_PERIOD) + 1)
@@ -388,7 +393,8 @@ def virtual_playback(data: Path, plant: Path, route: str, work: Path) -> dict[st
     return {"report": reports[-1], "lag": lag, "truth": truth}
 
 
-def realtime_truth(log: SessionLogFile, truth: SessionLogFile) -> dict[int, dict[str, Any]]:
+def realtime_truth(log: SessionLogFile, references: RouteSamples,
+                   truth: SessionLogFile) -> dict[int, dict[str, Any]]:
     """Return per joint the true tracking and the set-points' delivery, from the two logs.
 
     The true tracking is :func:`true_tracking` at the ground truth's samples. The delivery
@@ -401,7 +407,7 @@ def realtime_truth(log: SessionLogFile, truth: SessionLogFile) -> dict[int, dict
     samples = list(truth.messages(["/sim/truth"]))
     times = (np.array([m.log_time for m in samples], dtype=float) - origin) / 1e9
     result: dict[int, dict[str, Any]] = {}
-    for index, (node, (t, reference, _)) in enumerate(route_samples(log).items()):
+    for index, (node, (t, reference, _)) in enumerate(references.items()):
         joints = [m.data["joints"][index] for m in samples]
         angle = np.array([j["angle_deg"] for j in joints])
         law = np.array([np.nan if j["reference_deg"] is None else j["reference_deg"]
@@ -704,17 +710,19 @@ def measure(data: Path, plant: Path, route: str, seconds: float, work: Path,
     if not logs:
         raise RuntimeError(f"the host wrote no session log:\n{host.text()[-3000:]}")
     truth_path = run["truth"]
-    if not truth_path.exists():
-        session_logs(truth_path.parent)
+    if not truth_path.exists():  # the simulator did not get to finish its log
+        truth_path = salvage(truth_path.with_name(truth_path.name + ACTIVE_SUFFIX))
     with SessionLogFile(logs[-1]) as log, SessionLogFile(truth_path) as truth:
         reports = playback_reports(log)
         sent = SentFrames.read(log)
+        references = route_samples(log)
         result.update(
             host_log=str(log.path), truth_log=str(truth_path),
             playback_s=sum(p.duration_s for p in phases(log) if p.state == "PLAYBACK"),
             cycle=host_cycle(log, sent), heartbeat=heartbeat(sent),
             watchdog=watchdog_trips(truth, log), reports=len(reports),
-            rms=pooled_rms(reports), lag=tracking_lag(log), truth=realtime_truth(log, truth),
+            rms=pooled_rms(reports), lag=tracking_lag(references),
+            truth=realtime_truth(log, references, truth),
             warnings=[m.data["message"] for m in log.messages(["/log"])
                       if m.data["level"] >= 3][:10])
     if host.usage.returncode != 0:
