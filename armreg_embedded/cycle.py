@@ -154,14 +154,14 @@ class SampleClock:
         return self._date
 
 
-def first_tick_after(sent_at: float, tick_seen: float, loop_hz: float) -> float:
-    """Return when a drive first acts on a frame the host sent at ``sent_at``, s.
+def first_tick_after(arrival: float, tick_seen: float, loop_hz: float) -> float:
+    """Return when a drive first acts on a frame that reached it at ``arrival``, s.
 
-    The drive acts at its first control tick after the frame arrives (one frame time after
-    it was sent); its ticks fall every loop period from ``tick_seen``, a feedback sample time.
+    The drive acts at its first control tick after the frame arrives; its ticks fall every
+    loop period from ``tick_seen``, a feedback sample time.
     """
     loop_period = 1.0 / loop_hz
-    return tick_seen + math.ceil((sent_at + FRAME_TIME - tick_seen) / loop_period) * loop_period
+    return tick_seen + math.ceil((arrival - tick_seen) / loop_period) * loop_period
 
 
 class BusFailedError(ArmregError, RuntimeError):
@@ -257,6 +257,11 @@ class DriveClient:
         Its VERSION signals.
     setpoint : SetPoint or None
         The set-point last sent to it; None since it last took its own position as one.
+    setpoint_arrival : float or None
+        When the first frame of that set-point reached the drive, s, as the bus carries it
+        (:meth:`HostCycle.arrival_after`), from when the frame was handed over: a step's
+        instant follows from it (:func:`first_tick_after`), however long the cycle took to
+        send it.
     feedback_delay : float
         How long after its sample its feedback leaves, s: its parameter ``feedback_delay``,
         as last read.
@@ -274,6 +279,7 @@ class DriveClient:
     feedback: Feedback | None = None
     version: dict[str, int] | None = None
     setpoint: SetPoint | None = None
+    setpoint_arrival: Seconds | None = None
     feedback_delay: float = 0.0
     answers: dict[int, ParamAnswer] = field(default_factory=dict)
 
@@ -655,16 +661,23 @@ class HostCycle:
         bus a frame arrives as it is sent, not at the wire's pace: each is shifted along its
         velocity by how long after the cycle's decision it leaves (the host's own time to
         get there grows with the machine's load), the time to build and hand a frame over
-        taken as its mean over the frames before.
+        taken as its mean over the frames before. When a changed set-point reached its drive
+        is noted on the drive's client (:attr:`DriveClient.setpoint_arrival`), reckoned from
+        when its frame was handed over, not from the decision: the two part when the cycle's
+        work between them takes long (a step recorded and logged, in real time).
         """
         stream = self.policy is SendPolicy.STREAM
+        sent, first = 0, self.clock.now()  # the cycle's set-points queue from the first
         for node, setpoint in self._commands.items():
             client = self.clients[node]
-            if stream or client.setpoint != setpoint:
-                client.setpoint = setpoint
-                if self.queues_frames:
-                    self.send(self._setpoint_frame(node, setpoint))
-                    continue
+            changed = client.setpoint != setpoint
+            if not (stream or changed):
+                continue
+            client.setpoint = setpoint
+            if self.queues_frames:
+                self.send(self._setpoint_frame(node, setpoint))
+                arrival = first + self.arrival_after(sent)
+            else:
                 # On its way once built and handed over: that takes as long as it took the
                 # frames before (the mean, measured here).
                 start = self.clock.now()
@@ -672,7 +685,11 @@ class HostCycle:
                 self.send(self._setpoint_frame(node, SetPoint(
                     setpoint.position + setpoint.velocity * late, setpoint.velocity,
                     setpoint.voltage)))
-                self._handover += HANDOVER_GAIN * (self.clock.now() - start - self._handover)
+                arrival = self.clock.now()
+                self._handover += HANDOVER_GAIN * (arrival - start - self._handover)
+            if changed:
+                client.setpoint_arrival = arrival
+            sent += 1
         now = self.clock.now()
         if now >= self._next_heartbeat:
             self.send_heartbeat()

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import bisect
 import enum
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -119,7 +119,11 @@ class _JointRun:
     phase: _Phase = _Phase.SETTLE_START
     index: int = -1
     setpoint: float = 0.0
-    step_start: float = 0.0
+    #: The step's instant: the drive's first tick with the new set-point, s; None until the
+    #: set-point's frame has gone out (it is dated from the frame, not from the decision).
+    step_start: float | None = 0.0
+    stepped_at: float = 0.0  # when the step was decided, s
+    tick_seen: float = 0.0  # a sample time of the drive's ticks, s
     start_angle: float = 0.0
     start_setpoint: float = 0.0
     samples_t: list[float] = field(default_factory=list)
@@ -183,8 +187,17 @@ class Identification:
         run.samples_t.append(feedback.sampled)
         run.samples_y.append(feedback.position)
 
-    def step(self, now: float) -> list[RecordedStep]:
+    def step(self, now: float, arrivals: Mapping[NodeId, float | None]) -> list[RecordedStep]:
         """Advance every joint's plan; return the steps completed in this cycle.
+
+        Parameters
+        ----------
+        now : float
+            The cycle's time, s.
+        arrivals : mapping
+            Per joint, when the frame of its current set-point reached its drive, s
+            (:attr:`~armreg_embedded.cycle.DriveClient.setpoint_arrival`): a step begins at
+            the drive's first tick after its frame arrived.
 
         Raises
         ------
@@ -192,7 +205,10 @@ class Identification:
             If a joint does not settle within its plan's ``max_hold``.
         """
         completed: list[RecordedStep] = []
-        for run in self._runs.values():
+        for node, run in self._runs.items():
+            arrival = arrivals.get(node)
+            if run.step_start is None and arrival is not None and arrival >= run.stepped_at:
+                run.step_start = first_tick_after(arrival, run.tick_seen, run.limits.loop_hz)
             if run.phase is _Phase.DONE or not self._settled(run, now):
                 continue
             if run.phase is _Phase.STEP:
@@ -201,13 +217,13 @@ class Identification:
         return completed
 
     def _settled(self, run: _JointRun, now: float) -> bool:
-        held = now - run.step_start
+        held = now - (run.stepped_at if run.step_start is None else run.step_start)
         if held > run.plan.max_hold:
             raise IdentificationError(
                 f"joint {run.plan.node_id}: step to {run.setpoint:.2f} deg did not settle "
                 f"within {run.plan.max_hold:g} s")
-        if held < run.plan.min_hold or not run.samples_t:
-            return False
+        if run.step_start is None or held < run.plan.min_hold or not run.samples_t:
+            return False  # not yet dated (its frame is not out), or not held long enough
         window_start = run.samples_t[-1] - run.plan.settle_window
         if run.samples_t[0] > window_start:
             return False
@@ -216,6 +232,7 @@ class Identification:
         return max(recent) - min(recent) <= band
 
     def _record(self, run: _JointRun) -> RecordedStep:
+        assert run.step_start is not None  # a step is settled only once dated
         t = np.array(run.samples_t) - run.step_start
         y = np.array(run.samples_y) - run.start_angle
         keep = t >= 0.0
@@ -238,7 +255,7 @@ class Identification:
         run.start_angle = run.samples_y[-1]
         run.start_setpoint = run.setpoint
         run.setpoint = run.targets[run.index]
-        run.step_start = first_tick_after(now, run.samples_t[-1], run.limits.loop_hz)
+        run.step_start, run.stepped_at, run.tick_seen = None, now, run.samples_t[-1]
         run.samples_t.clear()
         run.samples_y.clear()
 

@@ -135,6 +135,41 @@ def test_a_set_point_is_for_when_it_reaches_its_drive(bench: ModuleType,
     bus.shutdown()
 
 
+@pytest.mark.parametrize("queues_frames", [True, False], ids=["CAN wire", "network"])
+def test_a_changed_set_point_arrives_when_its_frame_went_out_not_at_the_decision(
+        bench: ModuleType, queues_frames: bool) -> None:
+    bus, clock = bench.ScriptedBus(), bench.SteppedClock()
+    cycle = HostCycle(bus, clock, NODES, host_state=lambda: 3, queues_frames=queues_frames)
+    spacing, thinking = 180e-6, 4.3e-3  # a frame's hand-over; the decision's own work
+    sent = bus.send
+    bus.send = lambda msg, timeout=None: (sent(msg), clock.wait_until(clock.t + spacing))
+    cycle.policy = SendPolicy.STREAM
+
+    def cycle_to(setpoints: dict[int, SetPoint]) -> tuple[float, dict[int, float | None]]:
+        def decide(now: float) -> bool:
+            cycle.command(setpoints)
+            clock.wait_until(clock.t + thinking)
+            return False
+
+        decided = clock.t
+        cycle.once(decide)
+        return decided, {n: cycle.clients[n].setpoint_arrival for n in NODES}
+
+    decided, arrivals = cycle_to({n: SetPoint(1.0) for n in NODES})
+    # On a CAN wire behind the set-points before it from the first hand-over; on a network
+    # once handed over. Either way after the decision's work, not at the decision.
+    first = decided + thinking
+    assert [arrivals[n] for n in NODES] == pytest.approx(
+        [first + (k + 1) * FRAME_TIME if queues_frames else first + (k + 1) * spacing
+         for k in range(len(NODES))], abs=1e-9)
+    clock.wait_until(clock.t + 2e-3)
+    _, again = cycle_to({**{n: SetPoint(1.0) for n in NODES}, NODES[1]: SetPoint(2.0)})
+    # Sent again as they were (streaming): those keep when they first arrived.
+    assert again[NODES[0]] == arrivals[NODES[0]] and again[NODES[2]] == arrivals[NODES[2]]
+    assert again[NODES[1]] > arrivals[NODES[1]] + 2e-3
+    bus.shutdown()
+
+
 def test_feedback_on_a_can_wire_is_dated_by_its_burst_and_each_tick_has_its_own(
         bench: ModuleType) -> None:
     bus, clock = bench.ScriptedBus(), bench.SteppedClock()

@@ -18,7 +18,14 @@ from armreg_embedded.cli import main
 from armreg_embedded.cycle import Feedback
 from armreg_embedded.design import DesignError, DesignSpec, PidDesign
 from armreg_embedded.fit import FitResult
-from armreg_embedded.identify import IdentificationError, paper_plan
+from armreg_embedded.identify import (
+    Identification,
+    IdentificationError,
+    JointLimits,
+    JointPlan,
+    RecordedStep,
+    paper_plan,
+)
 from armreg_embedded.phases.design import DesignRunner, StepCheck
 from armreg_embedded.phases.identify import IdentifyRunner
 from armreg_embedded.profile import Profile, ProfileError
@@ -146,6 +153,36 @@ def test_sequential_identification_holds_the_others_with_their_hold_gains(
         assert session.drives.read_param(3, "kp") == pytest.approx(plans[2].p_gain)
     for joint in load_plant(plant_file).ideal_joints():  # independent joints: no bias at all
         assert pytest.approx(joint.K, rel=0.03) == fits[joint.node_id].require().K
+
+
+def test_a_step_begins_at_the_first_tick_after_its_frame_arrived_however_late() -> None:
+    """In real time the cycle's work between a decision and its frames takes time (a step
+    recorded and logged took up to 5 ms): the step is dated from its frame, not its decision."""
+    run = Identification([JointPlan(1, p_gain=0.1, steps_deg=(10.0,))],
+                         {1: JointLimits(0.0035, 48.0, 1000.0, -90.0, 90.0)}, {1: 0.0}, 0.0)
+    late = 4.3e-3  # from the cycle's decision to its set-point frame's arrival, s
+    commanded, arrival, acting = run.setpoints()[1].position, None, np.inf
+    recorded: list[RecordedStep] = []
+    sample = 0.0
+    while not recorded:
+        sample += 2e-3  # a feedback sample every other drive tick
+        # The joint goes to its set-point at the drive's first tick with the frame.
+        run.observe(1, Feedback(sample, sample, commanded if sample >= acting else 0.0,
+                                0.0, 0.0, False))
+        now = sample + 0.9e-3  # the cycle
+        recorded += run.step(now, {1: arrival})
+        if recorded:
+            break
+        if run.setpoints()[1].position != commanded:  # sent now, arriving late
+            commanded, arrival = run.setpoints()[1].position, now + late
+            acting = sample + np.ceil((arrival - sample) / 1e-3 - 1e-9) * 1e-3
+        assert sample < 5.0, "the step never settled"
+    response = recorded[0].response
+    # Its time line starts at that tick: every sample on it shows the joint there already
+    # (one dated from the decision would start 4 ms early, at the joint still at rest).
+    assert response.t[0] == pytest.approx(0.0, abs=1e-9)
+    assert response.y == pytest.approx(np.full(len(response.y), 10.0))
+    assert len(response.t) == round((sample - acting) / 2e-3) + 1
 
 
 def test_out_of_order_triggers_are_refused_with_their_reason(tmp_path: Path) -> None:

@@ -164,12 +164,18 @@ class DesignRunner(PhaseRunner):
                 samples.append(feedback)
 
         cycle = s.drives.cycle
-        sent = s.clock.now()
-        feedback = s.drives.clients[node].feedback
+        client = s.drives.clients[node]
+        feedback = client.feedback
         assert feedback is not None  # position() read it
-        t0 = first_tick_after(sent, feedback.sampled, s.limits[node].loop_hz)
         with cycle.subscribe_feedback(record):
+            stepped = s.clock.now()
             cycle.command({**hold, node: SetPoint(start + amplitude_deg)})
+            # The step's instant is dated from its frame, once that is out.
+            s.run(lambda now: client.setpoint_arrival is not None
+                  and client.setpoint_arrival >= stepped)
+            assert client.setpoint_arrival is not None
+            t0 = first_tick_after(client.setpoint_arrival, feedback.sampled,
+                                  s.limits[node].loop_hz)
             s.run(lambda now: now - t0 >= duration_s)
             cycle.command(hold)
             s.run(lambda now: now - t0 >= 2 * duration_s)

@@ -65,7 +65,8 @@ class IdentifyRunner(PhaseRunner):
                                  s.clock.now())
 
             def step(now: Seconds, run: Identification = run) -> bool:
-                for recorded in run.step(now):
+                arrivals = {n: drives.clients[n].setpoint_arrival for n in nodes}
+                for recorded in run.step(now, arrivals):
                     self._log_step(recorded, now)
                     if on_step is not None:
                         on_step(recorded)
