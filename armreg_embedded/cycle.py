@@ -657,38 +657,37 @@ class HostCycle:
     def transmit(self) -> None:
         """Send the commanded set-points the policy calls for, then the heartbeat when due.
 
-        A set-point is for when it reaches its drive (:meth:`arrival_after`). On a network
-        bus a frame arrives as it is sent, not at the wire's pace: each is shifted along its
-        velocity by how long after the cycle's decision it leaves (the host's own time to
-        get there grows with the machine's load), the time to build and hand a frame over
-        taken as its mean over the frames before. When a changed set-point reached its drive
-        is noted on the drive's client (:attr:`DriveClient.setpoint_arrival`), reckoned from
-        when its frame was handed over, not from the decision: the two part when the cycle's
-        work between them takes long (a step recorded and logged, in real time).
+        A set-point is planned for when it reaches its drive after the cycle's decision
+        (:meth:`arrival_after`), but leaves only when the host has got to it and handed it
+        over: each is shifted along its velocity by that lateness (the host's own time from
+        the decision, which grows with the machine's load, and the time to build and hand a
+        frame over, its mean over the frames before). On a CAN wire the cycle's frames queue
+        behind the first one handed over, at the bitrate; on a network bus each arrives as
+        it is handed over. When a changed set-point reached its drive is noted on the
+        drive's client (:attr:`DriveClient.setpoint_arrival`): a step is dated from it, not
+        from the decision (in real time the cycle's work between the two can take ms: a step
+        recorded and logged).
         """
         stream = self.policy is SendPolicy.STREAM
-        sent, first = 0, self.clock.now()  # the cycle's set-points queue from the first
+        # On a CAN wire the cycle's set-points queue behind the first, once it is handed over.
+        on_wire = self.clock.now() + self._handover
+        sent = 0
         for node, setpoint in self._commands.items():
             client = self.clients[node]
             changed = client.setpoint != setpoint
             if not (stream or changed):
                 continue
             client.setpoint = setpoint
-            if self.queues_frames:
-                self.send(self._setpoint_frame(node, setpoint))
-                arrival = first + self.arrival_after(sent)
-            else:
-                # On its way once built and handed over: that takes as long as it took the
-                # frames before (the mean, measured here).
-                start = self.clock.now()
-                late = start - self._decided + self._handover
-                self.send(self._setpoint_frame(node, SetPoint(
-                    setpoint.position + setpoint.velocity * late, setpoint.velocity,
-                    setpoint.voltage)))
-                arrival = self.clock.now()
-                self._handover += HANDOVER_GAIN * (arrival - start - self._handover)
+            start = self.clock.now()
+            late = (on_wire if self.queues_frames else start + self._handover) - self._decided
+            self.send(self._setpoint_frame(node, SetPoint(
+                setpoint.position + setpoint.velocity * late, setpoint.velocity,
+                setpoint.voltage)))
+            handed = self.clock.now()
+            self._handover += HANDOVER_GAIN * (handed - start - self._handover)
             if changed:
-                client.setpoint_arrival = arrival
+                client.setpoint_arrival = (on_wire + self.arrival_after(sent)
+                                           if self.queues_frames else handed)
             sent += 1
         now = self.clock.now()
         if now >= self._next_heartbeat:

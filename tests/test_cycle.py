@@ -116,20 +116,21 @@ def test_a_set_point_is_for_when_it_reaches_its_drive(bench: ModuleType,
         clock.wait_until(clock.t + thinking)
         return False
 
-    # A network host learns how long a frame takes it to hand over (the mean over the frames
+    # The host learns how long a frame takes it to hand over (the mean over the frames
     # before): the last of 150 cycles' set-points.
-    for _ in range(1 if queues_frames else 150):
+    for _ in range(150):
         cycle.once(decide)
     checker = protocol.FrameChecker(protocol.frame_ids(NODES, ["HOST"]), cycle.owner)
     positions = [checker.check(m).signals["position"]  # type: ignore[union-attr]
                  for m in _sent(bus, "SETPOINT")][-3:]
-    # On a CAN wire the frames queue behind each other at the bitrate, whenever the host
-    # hands them over: planned for their place in the burst, they go out as commanded. On a
-    # network each arrives as it is sent: planned for the decision, each goes along its
-    # velocity by how long after the decision it was handed over.
+    # On a CAN wire the frames queue behind the first at the bitrate once it is handed over:
+    # planned for their place in the burst, each goes along its velocity by how long after
+    # the decision the first was handed over. On a network each arrives as it is sent:
+    # planned for the decision, each goes along its velocity by how long after the decision
+    # it was handed over.
     assert [cycle.arrival_after(k) for k in range(3)] == (
         [(k + 1) * FRAME_TIME for k in range(3)] if queues_frames else [0.0] * 3)
-    expected = [10.0 + (0.0 if queues_frames else 50.0 * (thinking + spacing * (k + 1)))
+    expected = [10.0 + 50.0 * (thinking + spacing * (1 if queues_frames else k + 1))
                 for k in range(3)]
     assert positions == pytest.approx(expected, abs=1e-3)  # the DBC's position resolution
     bus.shutdown()
