@@ -163,20 +163,20 @@ def test_a_step_begins_at_the_first_tick_after_its_frame_arrived_however_late() 
     late = 4.3e-3  # from the cycle's decision to its set-point frame's arrival, s
     commanded, arrival, acting = run.setpoints()[1].position, None, np.inf
     recorded: list[RecordedStep] = []
-    sample = 0.0
-    while not recorded:
-        sample += 2e-3  # a feedback sample every other drive tick
+    for k in range(1, 2500):
+        sample = 2e-3 * k  # a feedback sample every other drive tick
         # The joint goes to its set-point at the drive's first tick with the frame.
         run.observe(1, Feedback(sample, sample, commanded if sample >= acting else 0.0,
                                 0.0, 0.0, False))
         now = sample + 0.9e-3  # the cycle
-        recorded += run.step(now, {1: arrival})
+        recorded = run.step(now, {1: arrival})
         if recorded:
             break
         if run.setpoints()[1].position != commanded:  # sent now, arriving late
             commanded, arrival = run.setpoints()[1].position, now + late
             acting = sample + np.ceil((arrival - sample) / 1e-3 - 1e-9) * 1e-3
-        assert sample < 5.0, "the step never settled"
+    else:
+        pytest.fail("the step never settled")
     response = recorded[0].response
     # Its time line starts at that tick: every sample on it shows the joint there already
     # (one dated from the decision would start 4 ms early, at the joint still at rest).
