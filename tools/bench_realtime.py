@@ -14,12 +14,15 @@ true tracking and how the set-points reached the drives (`/sim/truth`), CPU shar
 RSS per process. Last, a session plays the route once on the embedded simulator, as
 ``armreg playback`` does: the virtual-time RMS, lag and true tracking to compare with.
 ``--soak MINUTES`` plays back for that long instead and fits a line to the RSS samples
-(MB per minute), ``--demo-rss`` also reports the demo's peak RSS and speed.
+(MB per minute), ``--demo-rss`` also reports the demo's peak RSS and speed, ``--identify``
+also identifies in real time with the demo's plan from where the demo identified and
+compares each joint's K and a with the demo's.
 
 Usage::
 
     python tools/bench_realtime.py [--data DIR] [--steps 10,30,50] [--seconds 60]
-                                   [--soak MINUTES] [--demo-rss] [--json FILE] [--work DIR]
+                                   [--soak MINUTES] [--demo-rss] [--identify] [--json FILE]
+                                   [--work DIR]
 
 Run as root (``ip netns add``). The machine's other work shows in the figures: run it
 alone for numbers to compare.
@@ -504,6 +507,55 @@ def resting_at_route(data: Path, route: str) -> list[str]:
     return ["--hand", str(stored)] if header == "t,j1,j2,j3" else []
 
 
+def simulator(prefix: Sequence[str], data: Path, plant: Path, route: str, truth: Path,
+              duration: float, output: Path) -> Child:
+    """Start ``python -m firmware_sim`` on the run's bus; return it once it is up.
+
+    Its arm rests at the route's start and it logs its ground truth to ``truth``; it is up
+    once its bus and its log are open.
+    """
+    sim = Child("python -m firmware_sim", [
+        *prefix, sys.executable, "-m", "firmware_sim", *BUS, "--plant", str(plant),
+        *resting_at_route(data, route), "--log", str(truth), "--duration", f"{duration:.0f}"],
+        output).start()
+    try:
+        _wait_for_truth_log(sim, truth)
+    except RuntimeError:
+        sim.signal(15)
+        sim.wait(timeout=30.0)
+        raise
+    return sim
+
+
+def realtime_identification(data: Path, plant: Path, route: str, work: Path) -> dict[str, Any]:
+    """Identify in real time as the demo did in virtual time; return both models per joint.
+
+    The same plan (steps and P gains from the profile's provenance), the arm resting where
+    the demo identified it (the route's start): K and a should agree.
+    """
+    virtual = json.loads((data / "profile.json").read_text(encoding="utf-8"))["joints"]
+    plans = {node: joint["model"]["provenance"]["plan"] for node, joint in virtual.items()}
+    steps = ",".join(f"{x:g}" for x in next(iter(plans.values()))["steps_deg"])
+    gains = ",".join(f"{node}={plan['p_gain']:g}" for node, plan in plans.items())
+    folder = work / "identify"
+    with network_namespace(f"armreg-bench-{os.getpid()}") as netns:
+        prefix = inside(netns)
+        sim = simulator(prefix, data, plant, route, work / "truth-identify.mcap", 3600.0,
+                        work / "sim-identify.out")
+        try:
+            run_child("armreg identify", [*prefix, *_armreg(
+                "identify", "--steps", steps, "--p-gain", gains, *BUS, "--data", str(folder))],
+                work / "identify.out")
+        finally:
+            sim.signal(15)
+            sim.wait(timeout=30.0)
+    real = json.loads((folder / "profile.json").read_text(encoding="utf-8"))["joints"]
+    return {"steps_deg": steps, "p_gain": gains, "joints": {
+        node: {f"{key}_{kind}": joints[node]["model"][key]
+               for key in ("K", "a") for kind, joints in (("virtual", virtual), ("real", real))}
+        for node in virtual}}
+
+
 def realtime_run(data: Path, plant: Path, route: str, seconds: float, work: Path,
                  sample_period: float, tolerance: float) -> dict[str, Any]:
     """Run the simulator and the host in a namespace; return logs, usage and RSS samples."""
@@ -514,17 +566,12 @@ def realtime_run(data: Path, plant: Path, route: str, seconds: float, work: Path
     names: dict[str, dict[str, Any]] = {}
     with network_namespace(f"armreg-bench-{os.getpid()}") as netns:
         prefix = inside(netns)
-        sim = Child("python -m firmware_sim", [
-            *prefix, sys.executable, "-m", "firmware_sim", *BUS, "--plant", str(plant),
-            *resting_at_route(data, route), "--log", str(truth),
-            "--duration", f"{timeout + 60.0:.0f}"], work / "sim.out")
+        sim = simulator(prefix, data, plant, route, truth, timeout + 60.0, work / "sim.out")
         host = Child("host", [
             *prefix, sys.executable, str(Path(__file__).resolve()), "host", *BUS,
             "--data", str(data), "--log-dir", str(host_logs), "--route", route,
             "--seconds", f"{seconds:g}", "--tolerance", f"{tolerance:g}"], work / "host.out")
-        sim.start()
         try:
-            _wait_for_truth_log(sim, truth)
             host.start()
             end = time.monotonic() + timeout
             next_sample = time.monotonic()
@@ -827,6 +874,15 @@ def summary_text(result: dict[str, Any]) -> str:
             ["steps", "sim s", "wall s", "sim s per wall s", "CPU s", "peak RSS MB"],
             [[demo["steps"], demo["sim_seconds"], demo["wall_seconds"], demo["speed"],
               demo["cpu_s"], demo["peak_rss_mb"]]])]
+    if "identification" in result:
+        ident = result["identification"]
+        lines += [f"identification in real time against the demo's in virtual time (steps "
+                  f"{ident['steps_deg']} deg, P {ident['p_gain']} V/deg, from the same pose):",
+                  table(["joint", "K virtual", "K real time", "ratio", "a virtual",
+                         "a real time", "ratio"],
+                        [[node, j["K_virtual"], j["K_real"], j["K_real"] / j["K_virtual"],
+                          j["a_virtual"], j["a_real"], j["a_real"] / j["a_virtual"]]
+                         for node, j in ident["joints"].items()])]
     if rt["warnings"]:
         lines += ["host warnings and errors (/log):", *[f"  {w}" for w in rt["warnings"]]]
     lines.append(f"logs: {rt['host_log']}, {rt['truth_log']}")
@@ -856,6 +912,9 @@ def _parser() -> argparse.ArgumentParser:
                         help="RSS sampling period, s (default 5)")
     parser.add_argument("--demo-rss", action="store_true",
                         help="report the demo's peak RSS and speed (runs it even with --data)")
+    parser.add_argument("--identify", action="store_true",
+                        help="also identify in real time with the demo's plan, from where the "
+                             "demo identified, and compare K and a with the demo's")
     parser.add_argument("--work", type=Path, help="folder for the logs (default a new temp dir)")
     parser.add_argument("--json", type=Path, help="write the figures as JSON to this file")
     return parser
@@ -888,6 +947,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     virtual = virtual_playback(data, plant, args.route, work)
     result["virtual"] = {j["node_id"]: j["rms_deg"] for j in virtual["report"]["joints"]}
     result["virtual_lag"], result["virtual_truth"] = virtual["lag"], virtual["truth"]
+    if args.identify:
+        print("real-time identification …", flush=True)
+        result["identification"] = realtime_identification(data, plant, args.route, work)
     print(summary_text(result))
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=2), encoding="utf-8")
