@@ -49,6 +49,7 @@ from armreg_embedded.defaults import PATH_TOLERANCE
 from armreg_embedded.logs.read import SessionLogFile, phases
 from armreg_embedded.phases.design import DesignRunner
 from armreg_embedded.phases.playback import PlaybackRunner
+from armreg_embedded.profile import IdentifiedModel, Profile
 from armreg_embedded.report import table
 from armreg_embedded.salvage import salvage
 from armreg_embedded.subparsers.common import add_bus_arguments, open_session
@@ -57,6 +58,7 @@ from dbc import protocol
 from dbc.drive_law import DEFAULT_LOOP_HZ
 from dbc.mcap_log import ACTIVE_SUFFIX
 from dbc.timing import period, watchdog_default
+from dbc.typechecking import NodeId
 from firmware_sim.netns import inside, network_namespace
 from firmware_sim.plant import DEFAULT_PLANT
 
@@ -533,8 +535,8 @@ def realtime_identification(data: Path, plant: Path, route: str, work: Path) -> 
     The same plan (steps and P gains from the profile's provenance), the arm resting where
     the demo identified it (the route's start): K and a should agree.
     """
-    virtual = json.loads((data / "profile.json").read_text(encoding="utf-8"))["joints"]
-    plans = {node: joint["model"]["provenance"]["plan"] for node, joint in virtual.items()}
+    virtual = _models(data)
+    plans = {node: (model.provenance or {})["plan"] for node, model in virtual.items()}
     steps = ",".join(f"{x:g}" for x in next(iter(plans.values()))["steps_deg"])
     gains = ",".join(f"{node}={plan['p_gain']:g}" for node, plan in plans.items())
     folder = work / "identify"
@@ -549,11 +551,19 @@ def realtime_identification(data: Path, plant: Path, route: str, work: Path) -> 
         finally:
             sim.signal(15)
             sim.wait(timeout=30.0)
-    real = json.loads((folder / "profile.json").read_text(encoding="utf-8"))["joints"]
+    real = _models(folder)
     return {"steps_deg": steps, "p_gain": gains, "joints": {
-        node: {f"{key}_{kind}": joints[node]["model"][key]
-               for key in ("K", "a") for kind, joints in (("virtual", virtual), ("real", real))}
-        for node in virtual}}
+        node: {"K_virtual": virtual[node].K, "K_real": real[node].K,
+               "a_virtual": virtual[node].a, "a_real": real[node].a} for node in virtual}}
+
+
+def _models(data: Path) -> dict[NodeId, IdentifiedModel]:
+    """Return the identified models of a data folder's profile, by joint."""
+    from armreg_embedded.session import DataPaths
+
+    profile = Profile.load(DataPaths.under(data).profile)
+    return {node: model for node in sorted(profile.joints)
+            if (model := profile.model(node)) is not None}
 
 
 def realtime_run(data: Path, plant: Path, route: str, seconds: float, work: Path,
