@@ -88,7 +88,7 @@ PHASE_GAIN = 0.1
 
 #: The parameter id of a drive's feedback delay (DBC ``PARAM_REQUEST.param_id``).
 FEEDBACK_DELAY_ID = PARAM_IDS["feedback_delay"]
-#: Share of each set-point's build-and-send time the host's mean of it takes in (network bus).
+#: Share of each set-point's build-and-send time the host's mean of it takes in.
 HANDOVER_GAIN = 0.01
 
 #: On a network bus each drive's feedback delay is read again this often, s: it follows the
@@ -448,7 +448,7 @@ class HostCycle:
         self._delay_polls: collections.deque[NodeId] = collections.deque()
         self._next_delay_poll = math.inf
         self._decided = 0.0  # when the cycle's decision was taken, s: its set-points' time
-        self._handover = 0.0  # on a network bus, the mean time to build and send a frame, s
+        self._handover = 0.0  # the mean time to build and hand over a set-point frame, s
         self._anchor: Seconds | None = None  # when cycles fall, modulo the period
         self._anchored_burst: Seconds | None = None
 
@@ -629,9 +629,9 @@ class HostCycle:
         """Return when the ``index``-th set-point of a cycle (from 0) reaches its drive, s.
 
         After the cycle's decision: on a CAN wire behind the ones before it, one frame time
-        each; on a network bus, where a frame arrives as it is sent, at once, each frame
-        then shifted along its velocity by how long after the decision it left
-        (:meth:`transmit`).
+        each; on a network bus, where a frame arrives as it is sent, at once. Either way each
+        frame is then shifted along its velocity by how long after the decision it was handed
+        over (on a CAN wire: the cycle's first, :meth:`transmit`).
         """
         return (index + 1) * FRAME_TIME if self.queues_frames else 0.0
 
