@@ -532,13 +532,29 @@ def simulator(prefix: Sequence[str], data: Path, plant: Path, route: str, truth:
 def realtime_identification(data: Path, plant: Path, route: str, work: Path) -> dict[str, Any]:
     """Identify in real time as the demo did in virtual time; return both models per joint.
 
-    The same plan (steps and P gains from the profile's provenance), the arm resting where
-    the demo identified it (the route's start): K and a should agree.
+    The same plan (steps, P and hold gains, stepping, from the profile's provenance), the
+    arm resting where the demo identified it (the route's start): K and a should agree.
+
+    Raises
+    ------
+    SystemExit
+        If the joints were stepped by different amplitudes (``armreg identify --steps``
+        gives every joint the same).
     """
     virtual = _models(data)
-    plans = {node: (model.provenance or {})["plan"] for node, model in virtual.items()}
-    steps = ",".join(f"{x:g}" for x in next(iter(plans.values()))["steps_deg"])
+    provenance = {node: model.provenance or {} for node, model in virtual.items()}
+    plans = {node: record["plan"] for node, record in provenance.items()}
+    amplitudes = {tuple(plan["steps_deg"]) for plan in plans.values()}
+    if len(amplitudes) != 1:
+        raise SystemExit(f"error: the profile's joints were stepped by {sorted(amplitudes)}, "
+                         f"not one plan of steps")
+    steps = ",".join(f"{x:g}" for x in amplitudes.pop())
     gains = ",".join(f"{node}={plan['p_gain']:g}" for node, plan in plans.items())
+    holds = ",".join(f"{node}={plan['hold_gain']:g}" for node, plan in plans.items()
+                     if plan.get("hold_gain") is not None)
+    options = [*(["--hold-gain", holds] if holds else []),
+               *(["--simultaneous"] if any(record.get("stepping") == "simultaneous"
+                                           for record in provenance.values()) else [])]
     folder = work / "identify"
     with network_namespace(f"armreg-bench-{os.getpid()}") as netns:
         prefix = inside(netns)
@@ -546,7 +562,8 @@ def realtime_identification(data: Path, plant: Path, route: str, work: Path) -> 
                         work / "sim-identify.out")
         try:
             run_child("armreg identify", [*prefix, *_armreg(
-                "identify", "--steps", steps, "--p-gain", gains, *BUS, "--data", str(folder))],
+                "identify", "--steps", steps, "--p-gain", gains, *options, *BUS,
+                "--data", str(folder))],
                 work / "identify.out")
         finally:
             sim.signal(15)
