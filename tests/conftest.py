@@ -26,13 +26,13 @@ from firmware_sim.plant import IDEAL_PLANT, PlantConfig, load_plant
 #: cross-process ones, which run on a third: they mostly wait on real time (the drives' and
 #: the host's processes take about 0.6 of a core), so the third worker fills the two
 #: others' idle share instead of lengthening either. Chosen by the modules' measured times in
-#: the suite (``pytest -v --durations=0``, summed per module and worker; about 88 s each on
-#: 2026-12-18): the first worker has the log, log-writer, demo, CLI and pendant-screen
-#: modules; the second the session, playback, faulty-bus, keyed-pendant and browser ones, and
-#: test_quality, whose mypy run takes 6 s more on a fresh clone (no mypy cache yet).
+#: the suite (``pytest -n 0 --durations=0``, summed per module and worker; about 91 s each in
+#: a fresh clone on 2026-12-22): the first worker has the log, log-writer, demo, CLI,
+#: pendant-screen and browser modules; the second the session, playback, faulty-bus and
+#: keyed-pendant ones, and test_quality, whose mypy run takes 11 s more on a fresh clone (no
+#: mypy cache yet).
 SECOND_WORKER = frozenset({"test_session", "test_playback", "test_faulty_bus", "test_arm",
-                           "test_plant", "test_hand", "test_pendant", "test_pendant_web",
-                           "test_quality"})
+                           "test_plant", "test_hand", "test_pendant", "test_quality"})
 CROSS_PROCESS = frozenset({"test_processes"})
 
 
