@@ -6,7 +6,6 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-import control
 import numpy as np
 from numpy.typing import NDArray
 from scipy.integrate import cumulative_trapezoid
@@ -113,10 +112,6 @@ class JointModel:
         """
         wn = math.sqrt(self.K * p_gain)
         return wn, self.a / (2.0 * wn)
-
-    def transfer_function(self) -> control.TransferFunction:
-        """Return the linear part K/(s(s+a)) as a python-control transfer function."""
-        return control.tf([self.K], [1.0, self.a, 0.0])
 
 
 class _LoopTables:

@@ -242,6 +242,25 @@ class Session:
         self.log.profile(profile.to_json())
         self.note("info", f"profile {path}{' (saved from the one in force)' if keep else ''}")
 
+    def load_gains(self) -> None:
+        """Download the profile's gains to the drives and read them back, between phases.
+
+        Raises
+        ------
+        DriveError
+            If the profile has no gains for a joint on the bus; nothing is downloaded.
+        """
+        stored = {n: self.profile.gains(n) for n in self.drives.nodes}
+        missing = [n for n, gains in stored.items() if gains is None]
+        if missing:
+            raise DriveError(f"the profile has no gains for joint(s) {missing}: run design")
+        self.drives.bring_to(self.drives.nodes, PowerState.READY)
+        for node, gains in stored.items():
+            assert gains is not None  # refused above
+            self.drives.write_params(node, gains.parameters())
+            self.verified_gains.add(node)
+        self.note("info", "gains from the profile downloaded and read back")
+
     def position(self, node: NodeId) -> float:
         """Return where a joint is, by its last feedback, deg."""
         feedback = self.drives.clients[node].feedback

@@ -92,6 +92,26 @@ def test_the_parser_and_every_help_load_no_numerical_stack() -> None:
     assert report["loaded"] == []
 
 
+def test_only_the_design_loads_python_control() -> None:
+    # python-control takes 1.6 s to load: a command that identifies, teaches or plays back
+    # loads the phases it runs (before the bus opens) without it, and so do the log tools.
+    result = _python(textwrap.dedent("""
+        import json, sys
+        import armreg_embedded.logs.compare, armreg_embedded.logs.info, armreg_embedded.logs.report
+        import armreg_embedded.session
+        from armreg_embedded.phases import load
+
+        seen = {}
+        for phase in ("identify", "teach", "playback", "design"):
+            load(phase)
+            seen[phase] = "control" in sys.modules
+        print(json.dumps(seen))
+    """))
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout.splitlines()[-1]) == {
+        "identify": False, "teach": False, "playback": False, "design": True}
+
+
 def _write_cbor_log(path: Path) -> None:
     """Write a finished MCAP log whose one message is not JSON (as another tool may)."""
     with open(path, "wb") as stream:

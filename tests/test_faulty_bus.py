@@ -24,7 +24,6 @@ from armreg_embedded.drives import MISSED_HEARTBEATS, DriveGroup
 from armreg_embedded.evaluation import evaluate
 from armreg_embedded.faulty_bus import BusFaults, FaultyBus
 from armreg_embedded.logs.read import SessionLogFile
-from armreg_embedded.phases.design import DesignRunner
 from armreg_embedded.phases.playback import PlaybackResult, PlaybackRunner
 from armreg_embedded.playback import Playback
 from armreg_embedded.session import DataPaths, PhaseError, Session
@@ -89,7 +88,7 @@ def _played(root: Path, faults: BusFaults | None = None, trouble: BusFaults | No
         bus = connection.inject(faults or BusFaults(), seed)
         with Session(connection, paths) as session:
             session.start()
-            DesignRunner(session).load_gains()
+            session.load_gains()
             session.route = _sweep(60.0, 2.0, (-40.0, 30.0, 20.0))
             played = Played(session, connection, bus)
             drives = connection.simulator.rack.drives

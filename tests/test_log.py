@@ -90,7 +90,7 @@ def other_log(session_log: SessionRun, tmp_path_factory: pytest.TempPathFactory)
     _true_profile(paths.profile, PLANT)
     with open_embedded(PLANT) as connection, Session(connection, paths) as session:
         session.start()
-        DesignRunner(session).load_gains()
+        session.load_gains()
         playback = PlaybackRunner(session)
         playback.select(ROUTE)
         playback.run()
@@ -447,7 +447,7 @@ with open_embedded() as connection:
     session = Session(connection, DataPaths.under(Path(sys.argv[1])),
                       lambda text: print(text, flush=True))
     session.start()
-    DesignRunner(session).load_gains()
+    session.load_gains()
     playback = PlaybackRunner(session)
     playback.select("seam")
     printed = [0.0]

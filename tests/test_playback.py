@@ -51,7 +51,7 @@ def ready(tmp_path: Path) -> Iterator[tuple[Session, EmbeddedConnection]]:
     _true_profile(paths.profile)
     with open_embedded() as connection, Session(connection, paths) as session:
         session.start()
-        DesignRunner(session).load_gains()
+        session.load_gains()
         yield session, connection
 
 

@@ -284,7 +284,7 @@ def tell(event, **fields):
 with open_connection(BusSelection("udp_multicast", sys.argv[2])) as connection:
     session = Session(connection, DataPaths.under(Path(sys.argv[1])))
     session.start()
-    DesignRunner(session).load_gains()
+    session.load_gains()
     before = (session.profile.to_json(), session.routes.names())
     tell("idle")
     session.idle(lambda: session.state is SupervisorState.FAULT, timeout=10.0)
@@ -295,7 +295,7 @@ with open_connection(BusSelection("udp_multicast", sys.argv[2])) as connection:
     session.reset("drive 2 is back")
     tell("reset", state=session.state.name,
          kept=(session.profile.to_json(), session.routes.names()) == before)
-    DesignRunner(session).load_gains()  # drive 2 powered up afresh, without them
+    session.load_gains()  # drive 2 powered up afresh, without them
     runner = PlaybackRunner(session)
     runner.select("pass")
     tell("playing")

@@ -48,3 +48,53 @@ def imported_packages(folder: Path) -> set[str]:
 @pytest.mark.parametrize("folder", ["dbc", "firmware_sim"])
 def test_shared_and_firmware_packages_do_not_import_the_host(folder: str) -> None:
     assert "armreg_embedded" not in imported_packages(ROOT / folder)
+
+
+def _module_file(name: str) -> Path | None:
+    """Return the source of one of our modules (a package's ``__init__``), None if not ours."""
+    base = ROOT.joinpath(*name.split("."))
+    for path in (base.with_suffix(".py"), base / "__init__.py"):
+        if path.is_file():
+            return path
+    return None
+
+
+def _loaded_before_the_bus_opens() -> dict[str, Path]:
+    """Return our modules a session imports, and everything ``phases.load()`` imports."""
+    from armreg_embedded.phases import PHASE_MODULES
+
+    todo = ["armreg_embedded.session", *(m for modules in PHASE_MODULES.values() for m in modules)]
+    found: dict[str, Path] = {}
+    while todo:
+        name = todo.pop()
+        path = _module_file(name)
+        if name in found or path is None:
+            continue
+        found[name] = path
+        parents = name.split(".")[:-1]
+        todo += [".".join(parents[:i]) for i in range(1, len(parents) + 1)]
+        for node in ast.parse(path.read_text()).body:  # what it imports when it loads
+            if isinstance(node, ast.Import):
+                todo += [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                todo += [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
+    return found
+
+
+#: Modules among those whose functions may import, and why that happens before the bus opens.
+OPENS_BEFORE_THE_BUS = {
+    "armreg_embedded/connection.py": "opens the bus: it loads the backend it was asked for",
+    "dbc/mcap_log.py": "opens a log: lz4 loads in the writer of a log opened with it",
+}
+
+
+def test_what_a_session_runs_imports_nothing_once_it_runs() -> None:
+    # An import between two cycles holds a real-time host up past its drives' heartbeat
+    # timeout: the modules loaded before the bus opens import at module level only.
+    late = [f"{path.relative_to(ROOT)}:{node.lineno}"
+            for name, path in sorted(_loaded_before_the_bus_opens().items())
+            if str(path.relative_to(ROOT)) not in OPENS_BEFORE_THE_BUS
+            for function in ast.walk(ast.parse(path.read_text()))
+            if isinstance(function, ast.FunctionDef | ast.AsyncFunctionDef)
+            for node in ast.walk(function) if isinstance(node, ast.Import | ast.ImportFrom)]
+    assert not late, f"imports inside functions of modules a session runs: {late}"

@@ -47,7 +47,6 @@ import numpy as np
 
 from armreg_embedded.defaults import PATH_TOLERANCE
 from armreg_embedded.logs.read import SessionLogFile, phases
-from armreg_embedded.phases.design import DesignRunner
 from armreg_embedded.phases.playback import PlaybackRunner
 from armreg_embedded.profile import IdentifiedModel, Profile
 from armreg_embedded.report import table
@@ -370,18 +369,18 @@ def virtual_playback(data: Path, plant: Path, route: str, work: Path) -> dict[st
     Returns its report, its tracking lag and its true tracking at every drive tick of the
     route (the embedded simulator keeps the true angle of each).
     """
-    from armreg_embedded.phases import load_all
+    from armreg_embedded.phases import load
     from armreg_embedded.session import DataPaths, Session
     from armreg_embedded.simulator import open_embedded
 
-    load_all()
+    load("playback")
     connection = open_embedded(plant)
     with connection, Session(connection, DataPaths(
             data / "profile.json", data / "routes", work / "virtual")) as session:
         session.start()
         playback = PlaybackRunner(session)
         playback.select(route)
-        DesignRunner(session).load_gains()
+        session.load_gains()
         playback.run()
         path = session.close()
         with SessionLogFile(path) as log:
@@ -452,7 +451,7 @@ def host_main(argv: Sequence[str]) -> int:
     with open_session(args) as session:
         playback = PlaybackRunner(session)
         playback.select(args.route)
-        DesignRunner(session).load_gains()
+        session.load_gains()
         while played < args.seconds:
             count += 1
             print(f"{MARK} start {count} {time.time():.3f}", flush=True)

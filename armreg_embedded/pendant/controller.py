@@ -549,9 +549,7 @@ class PendantController:
                                  f"{check.settling_time_s:.3f} s")
 
     def _load_gains(self, session: Session) -> None:
-        from armreg_embedded.phases.design import DesignRunner
-
-        DesignRunner(session).load_gains()
+        session.load_gains()
 
     def _teach(self, session: Session, name: str, jog: _PendantJog | None) -> None:
         from armreg_embedded.phases.teach import TeachRunner

@@ -7,24 +7,39 @@ set-point policy, and stores and logs what it made.
 
 from __future__ import annotations
 
+import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # the session module imports no phase; the runners only hold a session
     from armreg_embedded.session import Session
 
 
-def load_all() -> None:
-    """Import every phase runner and what they report with, before the bus opens.
+#: What each phase's runner runs and reports with: the modules imported before the bus opens.
+PHASE_MODULES: dict[str, tuple[str, ...]] = {
+    "identify": ("armreg_embedded.phases.identify", "armreg_embedded.report"),
+    "design": ("armreg_embedded.phases.design", "armreg_embedded.design_report"),
+    "teach": ("armreg_embedded.phases.teach",),
+    "playback": ("armreg_embedded.phases.playback", "armreg_embedded.report"),
+}
+
+
+def load(*phases: str) -> None:
+    """Import the runners of ``phases`` (every phase when none is named) and their reports.
 
     Once the drives follow the host, an import between two cycles (scipy's signal package
     alone takes 0.4 s) holds the cycle up for longer than a drive's heartbeat timeout, and
-    the drives are seen as lost: whatever opens a session loads the phases first.
+    the drives are seen as lost: whatever opens a session loads first the phases it may run.
+    Only those: python-control, which only the design needs, takes 1.6 s to load, and
+    ``armreg teach`` or ``armreg log info`` starts without it.
+
+    Parameters
+    ----------
+    *phases : str
+        ``"identify"``, ``"design"``, ``"teach"`` or ``"playback"``.
     """
-    import armreg_embedded.phases.design
-    import armreg_embedded.phases.identify
-    import armreg_embedded.phases.playback
-    import armreg_embedded.phases.teach
-    import armreg_embedded.report  # noqa: F401 - loaded now, not between cycles
+    for phase in phases or tuple(PHASE_MODULES):
+        for module in PHASE_MODULES[phase]:
+            importlib.import_module(module)
 
 
 class PhaseRunner:

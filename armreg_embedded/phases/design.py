@@ -187,20 +187,6 @@ class DesignRunner(PhaseRunner):
                             f"{check.overshoot_pct:.2f} %, ts {check.settling_time_s:.3f} s")
         return check
 
-    def load_gains(self) -> None:
-        """Download the profile's gains to the drives and read them back."""
-        s = self.session
-        stored = {n: s.profile.gains(n) for n in s.drives.nodes}
-        missing = [n for n, gains in stored.items() if gains is None]
-        if missing:
-            raise DriveError(f"the profile has no gains for joint(s) {missing}: run design")
-        s.drives.bring_to(s.drives.nodes, PowerState.READY)
-        for node, gains in stored.items():
-            assert gains is not None  # refused above
-            s.drives.write_params(node, gains.parameters())
-            s.verified_gains.add(node)
-        s.note("info", "gains from the profile downloaded and read back")
-
 
 def drive_gains(design: PidGains, model: JointModel) -> DriveGains:
     """Return the drive parameters of a design, with the braking gain from the model.

@@ -60,12 +60,12 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 @contextmanager
-def open_session(args: argparse.Namespace) -> Iterator[Session]:
-    """Open the bus and a started session on it (the phases loaded first); close both."""
-    from armreg_embedded.phases import load_all
+def open_session(args: argparse.Namespace, *phases: str) -> Iterator[Session]:
+    """Open the bus and a started session on it for ``phases`` (loaded first); close both."""
+    from armreg_embedded.phases import load
     from armreg_embedded.session import DataPaths, Session
 
-    load_all()
+    load(*phases)
 
     with open_connection(BusSelection.from_args(args)) as connection:
         session = Session(connection, DataPaths.under(args.data, args.log_dir), print)

@@ -98,10 +98,10 @@ def _do_console(args: argparse.Namespace) -> int:
 
         serve(pendant_command(args), args.host, args.port)
         return 0
-    from armreg_embedded.phases import load_all
+    from armreg_embedded.phases import load
     from armreg_embedded.session import DataPaths
 
-    load_all()  # the keys start phases while the drives follow: nothing loads then
+    load()  # the keys start phases while the drives follow: nothing loads then
     paths = DataPaths.under(args.data, args.log_dir)
     # The bus is opened here, so that a wrong one is an error line before any screen.
     with open_connection(BusSelection.from_args(args), paced=not args.virtual) as connection:

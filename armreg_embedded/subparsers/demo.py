@@ -104,9 +104,9 @@ def _playbacks(session: Session, connection: EmbeddedConnection, route: Route,
     """Play the taught route as designed and under every robustness condition."""
     import numpy as np
 
+    from armreg_embedded.design_report import paper_verification_table
     from armreg_embedded.phases.design import DesignRunner
     from armreg_embedded.phases.playback import PlaybackRunner
-    from armreg_embedded.report import paper_verification_table
     from armreg_embedded.route import Route
 
     playback, design = PlaybackRunner(session), DesignRunner(session)

@@ -53,8 +53,9 @@ def spec_from(args: argparse.Namespace) -> DesignSpec:
 def design_and_report(session: Session, spec: DesignSpec, paper_gains: bool,
                       step_test: bool) -> None:
     """Design, print the gains beside the paper's and the verification, step-test on request."""
+    from armreg_embedded.design_report import gains_table, verification_table
     from armreg_embedded.phases.design import DesignRunner
-    from armreg_embedded.report import gains_table, table, verification_table
+    from armreg_embedded.report import table
 
     runner = DesignRunner(session)
     designs = runner.run(spec, paper_gains)
@@ -74,6 +75,6 @@ def design_and_report(session: Session, spec: DesignSpec, paper_gains: bool,
 
 
 def _do_design(args: argparse.Namespace) -> int:
-    with open_session(args) as session:
+    with open_session(args, "design") as session:
         design_and_report(session, spec_from(args), args.paper_gains, args.step_test)
     return 0

@@ -95,6 +95,6 @@ def identify_and_report(session: Session, args: argparse.Namespace) -> None:
 
 
 def _do_identify(args: argparse.Namespace) -> int:
-    with open_session(args) as session:
+    with open_session(args, "identify") as session:
         identify_and_report(session, args)
     return 0

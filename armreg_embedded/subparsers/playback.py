@@ -27,14 +27,13 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
 
 
 def _do_playback(args: argparse.Namespace) -> int:
-    from armreg_embedded.phases.design import DesignRunner
     from armreg_embedded.phases.playback import PlaybackRunner
     from armreg_embedded.report import tracking_table
 
-    with open_session(args) as session:
+    with open_session(args, "playback") as session:
         runner = PlaybackRunner(session)
         runner.select(args.route)
-        DesignRunner(session).load_gains()
+        session.load_gains()
         result = runner.run(args.override / 100.0, not args.no_feedforward, args.tolerance)
         print(tracking_table([result.record()]))
     return 0

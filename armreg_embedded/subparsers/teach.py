@@ -56,7 +56,6 @@ def add_subparser(subparsers: argparse._SubParsersAction[argparse.ArgumentParser
 
 
 def _do_teach(args: argparse.Namespace) -> int:
-    from armreg_embedded.phases.design import DesignRunner
     from armreg_embedded.phases.teach import TeachRunner
     from armreg_embedded.route import RouteError, RouteStore
     from armreg_embedded.session import DataPaths
@@ -78,13 +77,13 @@ def _do_teach(args: argparse.Namespace) -> int:
         store.export_csv(args.name, args.export)
         print(f"wrote {args.export}")
         return 0
-    with open_session(args) as session:
+    with open_session(args, "teach") as session:
         if args.jog is not None:
             problem = unknown_joints("--jog", (m.node_id for m in args.jog),
                                      session.drives.nodes)
             if problem is not None:
                 raise RouteError(problem)
-            DesignRunner(session).load_gains()  # jogging holds the joints with the designed loops
+            session.load_gains()  # jogging holds the joints with the designed loops
         route = TeachRunner(session).run(args.name, args.jog, args.max_duration)
         print(f"taught {route.name}: {route.duration:.2f} s, {len(route.t)} samples")
     return 0
