@@ -1,9 +1,11 @@
-"""Benchmark: wall time of ``armreg --help`` and of every ``armreg <cmd> --help``.
+"""Benchmark: wall time of ``armreg --help``, of every ``armreg <cmd> --help``, and start-up.
 
 Each figure is the median of N runs, each in a fresh process, so it includes the
 interpreter's start-up and every import the command makes, as the user waits for it. The
 commands are read from the parser (``armreg_embedded.cli.build_parser``), down to the
-actions of ``armreg log``.
+actions of ``armreg log``. Start-up is what a command that runs a phase imports before its
+bus opens: the session and the phase's modules (``phases.load``; a checkout from before it
+loads every phase, as its commands did).
 
 Usage: ``python tools/bench_cli.py [--runs N] [--tree DIR] [--command CMD] [--json FILE]``.
 ``--command`` defaults to the ``armreg`` console script beside this interpreter (not a
@@ -25,6 +27,7 @@ import time
 from pathlib import Path
 
 from armreg_embedded.cli import build_parser
+from armreg_embedded.phases import PHASE_MODULES  # the names only: it loads no phase
 
 
 def command_paths(parser: argparse.ArgumentParser) -> list[list[str]]:
@@ -58,6 +61,24 @@ def time_help(command: list[str], path: list[str], runs: int,
     return {"median_s": statistics.median(times), "min_s": min(times), "max_s": max(times)}
 
 
+#: What a command does before its bus opens, in a fresh interpreter, for one phase.
+STARTUP = ("import armreg_embedded.session\n"
+           "from armreg_embedded import phases\n"
+           "phases.load({phase!r}) if hasattr(phases, 'load') else phases.load_all()")
+
+
+def time_startup(phase: str, runs: int, env: dict[str, str]) -> dict[str, float]:
+    """Time the imports of a command that runs ``phase``, before its bus opens, s."""
+    times = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        # -P: not the working directory first, where a checkout would shadow --tree
+        subprocess.run([sys.executable, "-P", "-c", STARTUP.format(phase=phase)], env=env,
+                       check=True)
+        times.append(time.perf_counter() - start)
+    return {"median_s": statistics.median(times), "min_s": min(times), "max_s": max(times)}
+
+
 def main() -> None:
     """Time every help, print the figures and optionally write them as JSON."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -74,6 +95,8 @@ def main() -> None:
         env["PYTHONPATH"] = str(args.tree.resolve())
     figures = {" ".join(["armreg", *path, "--help"]): time_help(command, path, args.runs, env)
                for path in command_paths(build_parser())}
+    figures.update({f"start-up to run {phase}": time_startup(phase, args.runs, env)
+                    for phase in PHASE_MODULES})
     width = max(map(len, figures))
     print(f"{'command':<{width}}  median s  min s  max s   ({args.runs} runs, "
           f"{shlex.join(command)}, PYTHONPATH={env.get('PYTHONPATH', '')})")
