@@ -2,7 +2,9 @@
 
 The three drives run their 1 kHz loops and send feedback and status at the DBC rates; a
 host streams set-points to all three at the SETPOINT cycle time, sends its heartbeat and
-checks every frame it receives, so the figure is what a virtual-time session gets.
+checks every frame it receives, so the figure is what a virtual-time session gets. Then
+the arm alone: its physics stepped one drive tick at a time with nothing else, the floor
+under whatever the drives, the bus and the host are made to cost.
 
 Usage: ``python tools/bench_sim.py [--seconds S] [--plant FILE] [--json]``; ``--plant``
 defaults to the paper's arm on MuJoCo (``--plant firmware_sim/arms/paper_joints.toml`` for the
@@ -12,13 +14,18 @@ ideal joints).
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
+
+import mujoco
 
 from dbc import protocol, timing
 from dbc.protocol import DriveCommand, DriveMode, Frame, FrameBuilder, FrameChecker
+from firmware_sim.arm import MAX_PHYSICS_STEP, Arm, MujocoArm
 from firmware_sim.embedded import EmbeddedSimulator
 from firmware_sim.plant import load_plant
 
@@ -56,7 +63,9 @@ def run(sim_seconds: float, plant_file: Path | None = None) -> dict[str, float]:
             while (msg := bus.recv(0.0)) is not None:
                 received += isinstance(checker.check(msg), Frame)
         wall = time.perf_counter() - start
+        arm = arm_alone(sim.rack.arm, sim.rack.drives[0].loop_period, round(sim_seconds * 50))
         return {
+            **arm,
             "sim_seconds": steps * period,
             "wall_seconds": wall,
             "sim_seconds_per_wall_second": steps * period / wall,
@@ -64,6 +73,46 @@ def run(sim_seconds: float, plant_file: Path | None = None) -> dict[str, float]:
             "frames_received_by_host": float(received),
             "bus_load_pct": 100.0 * sim.network.busy_time / sim.now,
         }
+
+
+def arm_alone(arm: Arm, tick: float, ticks: int) -> dict[str, float]:
+    """Step the arm alone, one drive tick at a time, as the rack does; return µs per sim ms.
+
+    The floor under any speed-up of the rest: the physics with no drive, bus or host around
+    it, through ``Arm.step`` and, for the MuJoCo arm, MuJoCo's own ``mj_step`` on a copy of
+    its state with the same inputs written into it. The motors get 2 V sines (0.5–1.5 Hz):
+    the joints swing a few degrees, through their friction, never onto a stop (a joint held
+    on a stop would time the stop's constraint instead). Each the best of five runs.
+    """
+    volts = [[2.0 * math.sin(2.0 * math.pi * (0.5 + 0.5 * j) * k * tick + j)
+              for j in range(len(arm.joints))] for k in range(ticks)]
+    pushes = [0.0] * len(arm.joints)
+
+    def best_us(run: Callable[[], object]) -> float:
+        best = math.inf
+        for _ in range(5):
+            start = time.perf_counter()
+            run()
+            best = min(best, time.perf_counter() - start)
+        return best / (ticks * tick * 1e3) * 1e6
+
+    def through_the_arm() -> None:
+        for u in volts:
+            arm.step(u, tick, pushes)
+
+    figures = {"arm_alone_us_per_sim_ms": best_us(through_the_arm)}
+    if isinstance(arm, MujocoArm):
+        substeps = max(1, math.ceil(tick / MAX_PHYSICS_STEP - 1e-9))
+        model, data = arm.model, copy.copy(arm.data)
+        ctrl = data.ctrl
+
+        def mujoco_alone() -> None:
+            for u in volts:
+                ctrl[:] = u
+                mujoco.mj_step(model, data, substeps)
+
+        figures["mj_step_us_per_sim_ms"] = best_us(mujoco_alone)
+    return figures
 
 
 def main() -> None:
@@ -81,6 +130,11 @@ def main() -> None:
           f"{figures['sim_seconds_per_wall_second']:.2f} simulated s per wall s")
     print(f"bus: {figures['frames_on_bus']:.0f} frames, measured load "
           f"{figures['bus_load_pct']:.1f} % (worst-case stuffing)")
+    mujoco_share = (f", of which MuJoCo's own mj_step {figures['mj_step_us_per_sim_ms']:.1f} µs"
+                    if "mj_step_us_per_sim_ms" in figures else "")
+    print(f"the arm alone (physics only, one drive tick per step): "
+          f"{figures['arm_alone_us_per_sim_ms']:.1f} µs per simulated ms{mujoco_share} "
+          f"(50× real time allows 20 µs for everything)")
 
 
 if __name__ == "__main__":
