@@ -201,8 +201,7 @@ class MujocoArm(Arm):
             j for j in plant.joints if isinstance(j, MotorJointConfig)]
         self.model_file = plant.arm.model
         self.payload_kg = plant.arm.payload_kg
-        self.model = compile_arm(self.model_file, self.configs, self.payload_kg)
-        self.data = mujoco.MjData(self.model)
+        self._use(compile_arm(self.model_file, self.configs, self.payload_kg))
         self._dof = [int(self.model.jnt_dofadr[self.model.joint(c.joint).id])
                      for c in self.configs]
         self._qadr = [int(self.model.jnt_qposadr[self.model.joint(c.joint).id])
@@ -227,13 +226,23 @@ class MujocoArm(Arm):
         self.joints: list[_MotorJoint] = [
             _MotorJoint(self, i, c) for i, c in enumerate(self.configs)]
 
+    def _use(self, model: mujoco.MjModel, data: mujoco.MjData | None = None) -> None:
+        """Make ``model`` (and ``data``, new when None) the arm's, with views of its state.
+
+        Each ``data.qpos`` makes a new numpy view: the arm makes them once per data.
+        """
+        self.model = model
+        self.data = self._mujoco.MjData(model) if data is None else data
+        self._qpos, self._qvel = self.data.qpos, self.data.qvel
+        self._ctrl, self._force = self.data.ctrl, self.data.qfrc_applied
+
     def qpos(self, index: int) -> float:
         """Angle of joint ``index`` [rad]."""
-        return float(self.data.qpos[self._qadr[index]])
+        return float(self._qpos[self._qadr[index]])
 
     def qvel(self, index: int) -> float:
         """Velocity of joint ``index`` [rad/s]."""
-        return float(self.data.qvel[self._dof[index]])
+        return float(self._qvel[self._dof[index]])
 
     def jam(self, index: int, jammed: bool) -> None:
         """Fix joint ``index`` where it is (or free it) by its equality constraint."""
@@ -260,25 +269,26 @@ class MujocoArm(Arm):
                 raise ValueError(f"dt must be finite and > 0, got {dt!r}")
             steps = max(1, math.ceil(dt / MAX_PHYSICS_STEP - 1e-9))
             self.model.opt.timestep, self._dt, self._substeps = dt / steps, dt, steps
-        data, ctrl, applied_force = self.data, self.data.ctrl, self.data.qfrc_applied
+        ctrl, force, applied = self._ctrl, self._force, self._applied
         for i, (u, push, (v_max, dof, torque_per_volt)) in enumerate(
                 zip(volts, pushes, self._drive, strict=True)):
             if not (math.isfinite(u) and math.isfinite(push)):
                 raise ValueError(f"inputs must be finite, got u={u!r}, push={push!r}")
-            ctrl[i] = self._applied[i] = min(max(u, -v_max), v_max)
-            applied_force[dof] = push * torque_per_volt
-        held = [(qadr, dof, data.qpos[qadr]) for qadr, dof in self._jammed.values()]
-        self._mujoco.mj_step(self.model, data, nstep=self._substeps)
-        qpos, qvel = data.qpos, data.qvel
+            ctrl[i] = applied[i] = -v_max if u < -v_max else v_max if u > v_max else u
+            force[dof] = push * torque_per_volt
+        qpos, qvel = self._qpos, self._qvel
+        held = [(qadr, dof, qpos[qadr]) for qadr, dof in self._jammed.values()]
+        self._mujoco.mj_step(self.model, self.data, self._substeps)
         for qadr, dof, angle in held:  # a jammed joint stays where it was
             qpos[qadr] = angle
             qvel[dof] = 0.0
         # MuJoCo's joint limits are soft constraints that give a little under load; a hard
         # stop does not: the joint stops dead on it, as the ideal joints do.
+        angles = qpos.tolist()
         for qadr, dof, low, high in self._limits:
-            angle = qpos[qadr]
+            angle = angles[qadr]
             if angle < low or angle > high:
-                qpos[qadr] = min(max(angle, low), high)
+                qpos[qadr] = low if angle < low else high
                 qvel[dof] = 0.0
 
     def mount_payload(self, payload_kg: float) -> None:
@@ -290,7 +300,8 @@ class MujocoArm(Arm):
         data.eq_active[:] = self.data.eq_active
         model.eq_data[:] = self.model.eq_data
         self._mujoco.mj_forward(model, data)
-        self.model, self.data, self.payload_kg = model, data, payload_kg
+        self._use(model, data)
+        self.payload_kg = payload_kg
         self._dt = math.nan  # the new model's timestep is set at the next step
 
     def linearise(self, angles_deg: Sequence[float]) -> list[Linearisation]:

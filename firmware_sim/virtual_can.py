@@ -94,14 +94,16 @@ class VirtualCanNetwork:
         if self._in_flight is not None or not self._waiting:
             return
         waiting = self._waiting
-        if len(waiting) == 1:  # the common case: nothing to arbitrate
-            winner = waiting.pop()
-            start = max(self._idle_from, winner.ready, t)
-        else:
-            start = max(self._idle_from, min(q.ready for q in waiting), t)
-            winner = min((q for q in waiting if q.ready <= start),
-                         key=lambda q: (q.msg.arbitration_id, q.order))
-            waiting.remove(winner)
+        # Frames wait in the order they were submitted, at the wire's time, which never goes
+        # back: the first is the earliest ready, and among equal IDs the first submitted.
+        start = max(self._idle_from, waiting[0].ready, t)
+        winner = waiting[0]
+        for queued in waiting:
+            if queued.ready > start:
+                break
+            if queued.msg.arbitration_id < winner.msg.arbitration_id:
+                winner = queued
+        waiting.remove(winner)
         duration = self._duration(winner.msg.dlc, winner.msg.is_extended_id)
         self._in_flight = _InFlight(start + duration, winner)
         self.busy_time += duration
