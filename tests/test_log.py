@@ -438,7 +438,6 @@ def test_salvage_leftovers_skips_live_and_broken_ones(other_log: Path, tmp_path:
 KILLED_SESSION = """
 import sys, time
 from pathlib import Path
-from armreg_embedded.phases.design import DesignRunner
 from armreg_embedded.phases.playback import PlaybackRunner
 from armreg_embedded.session import DataPaths, Session
 from armreg_embedded.simulator import open_embedded

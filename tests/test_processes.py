@@ -238,11 +238,14 @@ def test_the_pipeline_across_processes_with_a_second_master_and_a_killed_host(
             # frame can wait in a scheduling gap of up to 40 ms (docs/performance.md), so 50 ms
             # either side. The truth gives the range of the angles at the ticks between its
             # samples: a joint hunting across a count can cross it and come back in between.
+            # The frame carries the count's angle rounded to its signal's resolution.
             low, high = passed_through(truth, index, t, FEEDBACK_AGE * 1e9)
             seen = np.array([m.data["position_deg"] for m in logged])
             outside = np.maximum(np.maximum(low - seen, seen - high), 0.0)
             worst = int(np.argmax(outside))
-            assert np.all(outside <= 360.0 / joint.counts_per_rev), (
+            resolution = protocol.database().get_message_by_frame_id(
+                protocol.frame_id("FEEDBACK", joint.node_id)).get_signal_by_name("position").scale
+            assert np.all(outside <= 360.0 / joint.counts_per_rev + resolution / 2), (
                 index, seen[worst], low[worst], high[worst])
     table = "\n".join(t for _, t in played.lines)
     rms = [float(re.split(r"\s{2,}", line)[2]) for line in table.splitlines()
@@ -273,7 +276,6 @@ HOST_SCRIPT = '''
 import json, sys, time
 from pathlib import Path
 from armreg_embedded.connection import BusSelection, open_connection
-from armreg_embedded.phases.design import DesignRunner
 from armreg_embedded.phases.playback import PlaybackRunner
 from armreg_embedded.session import DataPaths, PhaseError, Session
 from armreg_embedded.supervisor import SupervisorState
