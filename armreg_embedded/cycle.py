@@ -26,7 +26,7 @@ import secrets
 import threading
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Generic, TypeVar
+from typing import Generic, NamedTuple, TypeVar
 
 import can
 
@@ -187,9 +187,11 @@ class InterfaceGoneError(BusFailedError):
     """The bus cannot be read (``bus interface gone: …``): nothing gets through any more."""
 
 
-@dataclass(frozen=True)
-class Feedback:
+class Feedback(NamedTuple):
     """One cyclic feedback frame of a drive.
+
+    A named tuple, not a frozen dataclass: the host makes one per FEEDBACK frame, and a
+    frozen dataclass takes three times as long to make (0.9 against 2.8 µs here).
 
     Attributes
     ----------
@@ -218,9 +220,11 @@ class Feedback:
     saturated: bool
 
 
-@dataclass(frozen=True)
-class SetPoint:
-    """A set-point for one drive: position [deg], velocity [deg/s] and voltage [V] feed-forward."""
+class SetPoint(NamedTuple):
+    """A set-point for one drive: position [deg], velocity [deg/s] and voltage [V] feed-forward.
+
+    A named tuple, as `Feedback`: the cycle makes one per drive and cycle.
+    """
 
     position: float
     velocity: float = 0.0

@@ -20,7 +20,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from enum import IntEnum
 from importlib import resources
-from typing import Any
+from typing import Any, NamedTuple
 
 import can
 from cantools.database.can import Database, Message, Signal
@@ -125,9 +125,12 @@ class ProtocolError(ArmregError, ValueError):
     """The DBC and this code disagree, or a frame cannot be built from the given values."""
 
 
-@dataclass(frozen=True)
-class Frame:
+class Frame(NamedTuple):
     """An accepted frame, decoded.
+
+    A named tuple, not a frozen dataclass: every frame a drive or the host accepts makes
+    one, and a frozen dataclass takes more than twice as long to make (0.9 against 2.1 µs
+    here).
 
     Attributes
     ----------
