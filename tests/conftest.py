@@ -26,7 +26,7 @@ from firmware_sim.plant import IDEAL_PLANT, PlantConfig, load_plant
 #: cross-process ones, which run on a third: they mostly wait on real time (the drives' and
 #: the host's processes take about 0.6 of a core), so the third worker fills the two
 #: others' idle share instead of lengthening either. Chosen by the modules' measured times in
-#: the suite (``pytest -n 0 --durations=0``, summed per module and worker; about 91 s each in
+#: the suite (``pytest -n 0 --durations=0``, summed per module and worker; 91 and 94 s in
 #: a fresh clone on 2026-12-22): the first worker has the log, log-writer, demo, CLI,
 #: pendant-screen and browser modules; the second the session, playback, faulty-bus and
 #: keyed-pendant ones, and test_quality, whose mypy run takes 11 s more on a fresh clone (no

@@ -448,7 +448,7 @@ def host_main(argv: Sequence[str]) -> int:
                         help=f"path tolerance, deg (default {PATH_TOLERANCE:g})")
     args = parser.parse_args(argv)
     played, count = 0.0, 0
-    with open_session(args) as session:
+    with open_session(args, "playback") as session:
         playback = PlaybackRunner(session)
         playback.select(args.route)
         session.load_gains()

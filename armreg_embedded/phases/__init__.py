@@ -30,7 +30,7 @@ def load(*phases: str) -> None:
     alone takes 0.4 s) holds the cycle up for longer than a drive's heartbeat timeout, and
     the drives are seen as lost: whatever opens a session loads first the phases it may run.
     Only those: python-control, which only the design needs, takes 1.6 s to load, and
-    ``armreg teach`` or ``armreg log info`` starts without it.
+    ``armreg identify``, ``teach`` and ``playback`` start without it, as the log tools do.
 
     Parameters
     ----------
