@@ -267,7 +267,7 @@ class MujocoArm(Arm):
         if dt != self._dt:
             if not (dt > 0.0 and math.isfinite(dt)):
                 raise ValueError(f"dt must be finite and > 0, got {dt!r}")
-            steps = max(1, math.ceil(dt / MAX_PHYSICS_STEP - 1e-9))
+            steps = physics_substeps(dt)
             self.model.opt.timestep, self._dt, self._substeps = dt / steps, dt, steps
         ctrl, force, applied = self._ctrl, self._force, self._applied
         for i, (u, push, (v_max, dof, torque_per_volt)) in enumerate(
@@ -335,6 +335,11 @@ def linearise(model: mujoco.MjModel, configs: Sequence[MotorJointConfig],
             inertia, math.degrees(config.gear * config.kt / (config.resistance * inertia)),
             damping / inertia))
     return result
+
+
+def physics_substeps(dt: float) -> int:
+    """Return how many MuJoCo steps of at most `MAX_PHYSICS_STEP` make ``dt`` s (at least 1)."""
+    return max(1, math.ceil(dt / MAX_PHYSICS_STEP - 1e-9))
 
 
 def compile_arm(model_file: Path, configs: Sequence[MotorJointConfig],

@@ -59,21 +59,23 @@ def _module_file(name: str) -> Path | None:
     return None
 
 
-def _loaded_before_the_bus_opens() -> dict[str, Path]:
-    """Return our modules a session imports, and everything ``phases.load()`` imports."""
+def _loaded_before_the_bus_opens() -> dict[Path, ast.Module]:
+    """Return our modules a session imports, and everything ``phases.load()`` imports, parsed."""
     from armreg_embedded.phases import PHASE_MODULES
 
     todo = ["armreg_embedded.session", *(m for modules in PHASE_MODULES.values() for m in modules)]
-    found: dict[str, Path] = {}
+    seen: set[str] = set()
+    found: dict[Path, ast.Module] = {}
     while todo:
         name = todo.pop()
         path = _module_file(name)
-        if name in found or path is None:
+        if name in seen or path is None:
             continue
-        found[name] = path
+        seen.add(name)
+        found[path] = tree = ast.parse(path.read_text(), str(path))
         parents = name.split(".")[:-1]
         todo += [".".join(parents[:i]) for i in range(1, len(parents) + 1)]
-        for node in ast.parse(path.read_text()).body:  # what it imports when it loads
+        for node in tree.body:  # what it imports when it loads
             if isinstance(node, ast.Import):
                 todo += [alias.name for alias in node.names]
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
@@ -81,20 +83,24 @@ def _loaded_before_the_bus_opens() -> dict[str, Path]:
     return found
 
 
-#: Modules among those whose functions may import, and why that happens before the bus opens.
+#: The functions among those modules that may import, and why that is before the bus opens.
 OPENS_BEFORE_THE_BUS = {
-    "armreg_embedded/connection.py": "opens the bus: it loads the backend it was asked for",
-    "dbc/mcap_log.py": "opens a log: lz4 loads in the writer of a log opened with it",
+    ("armreg_embedded/connection.py", "faults"): "reads the options: the fault injector",
+    ("armreg_embedded/connection.py", "python_can_config"): "reads the options: python-can",
+    ("armreg_embedded/connection.py", "inject"): "wraps the bus before a session opens on it",
+    ("armreg_embedded/connection.py", "_open"): "opens the bus: the backend asked for",
+    ("dbc/mcap_log.py", "__init__"): "opens a log: lz4, in the writer of a log opened with it",
 }
 
 
 def test_what_a_session_runs_imports_nothing_once_it_runs() -> None:
     # An import between two cycles holds a real-time host up past its drives' heartbeat
-    # timeout: the modules loaded before the bus opens import at module level only.
-    late = [f"{path.relative_to(ROOT)}:{node.lineno}"
-            for name, path in sorted(_loaded_before_the_bus_opens().items())
-            if str(path.relative_to(ROOT)) not in OPENS_BEFORE_THE_BUS
-            for function in ast.walk(ast.parse(path.read_text()))
-            if isinstance(function, ast.FunctionDef | ast.AsyncFunctionDef)
-            for node in ast.walk(function) if isinstance(node, ast.Import | ast.ImportFrom)]
+    # timeout: the modules loaded before the bus opens import at module level only, but for
+    # the functions that open the bus or a log.
+    late = sorted({f"{path.relative_to(ROOT)}:{node.lineno}"
+                   for path, tree in _loaded_before_the_bus_opens().items()
+                   for function in ast.walk(tree)
+                   if isinstance(function, ast.FunctionDef | ast.AsyncFunctionDef)
+                   and (str(path.relative_to(ROOT)), function.name) not in OPENS_BEFORE_THE_BUS
+                   for node in ast.walk(function) if isinstance(node, ast.Import | ast.ImportFrom)})
     assert not late, f"imports inside functions of modules a session runs: {late}"

@@ -25,7 +25,7 @@ import mujoco
 
 from dbc import protocol, timing
 from dbc.protocol import DriveCommand, DriveMode, Frame, FrameBuilder, FrameChecker
-from firmware_sim.arm import MAX_PHYSICS_STEP, Arm, MujocoArm
+from firmware_sim.arm import Arm, MujocoArm, physics_substeps
 from firmware_sim.embedded import EmbeddedSimulator
 from firmware_sim.plant import load_plant
 
@@ -102,7 +102,8 @@ def arm_alone(arm: Arm, tick: float, ticks: int) -> dict[str, float]:
 
     figures = {"arm_alone_us_per_sim_ms": best_us(through_the_arm)}
     if isinstance(arm, MujocoArm):
-        substeps = max(1, math.ceil(tick / MAX_PHYSICS_STEP - 1e-9))
+        # The arm's steps above set its model's timestep for this tick.
+        substeps = physics_substeps(tick)
         model, data = arm.model, copy.copy(arm.data)
         ctrl = data.ctrl
 
