@@ -22,18 +22,16 @@ from firmware_sim.hand import HandRoute
 from firmware_sim.netns import NamespaceUnavailableError, network_namespace
 from firmware_sim.plant import IDEAL_PLANT, PlantConfig, load_plant
 
-#: The modules of the second worker; every other module runs on the first, but for the
-#: cross-process ones, which run on a third: they mostly wait on real time (the drives' and
-#: the host's processes take about 0.6 of a core), so the third worker fills the two
-#: others' idle share instead of lengthening either. Chosen by the modules' measured times in
-#: the suite (``pytest -n 0 --durations=0``, summed per module and worker; 91 and 94 s in
-#: a fresh clone on 2026-12-22): the first worker has the log, log-writer, demo, CLI,
-#: pendant-screen and browser modules; the second the session, playback, faulty-bus and
-#: keyed-pendant ones, and test_quality, whose mypy run takes 11 s more on a fresh clone (no
-#: mypy cache yet).
-SECOND_WORKER = frozenset({"test_session", "test_playback", "test_faulty_bus", "test_arm",
-                           "test_plant", "test_hand", "test_pendant", "test_quality"})
-CROSS_PROCESS = frozenset({"test_processes"})
+#: The modules the workers take first, in this order (``--dist loadfile`` without reordering:
+#: a worker takes the next module when it runs low, so the last ones taken are short and the
+#: workers end together). The cross-process ones lead: they mostly wait on real time (the
+#: drives' and the host's processes take about 0.6 of a core), so the work beside them fills
+#: the rest. Then the longest by their CPU time in the suite (per-test ``getrusage``, own and
+#: children's, 2026-12-22: 31, 31, 30, 26 and 21 s), and test_quality, whose mypy takes 11 s
+#: more on a fresh clone (no mypy cache yet); every other module follows in file order.
+FIRST_TAKEN = ("test_processes", "test_log", "test_playback", "test_session", "test_demo",
+               "test_pendant", "test_quality", "test_faulty_bus", "test_drive_properties",
+               "test_pendant_web")
 
 
 def _unavailable(reason: str) -> None:
@@ -55,12 +53,13 @@ def netns() -> Iterator[str]:
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Put each test in its module's worker group (``--dist loadgroup``)."""
-    for item in items:
+    """Order the modules as the workers should take them: `FIRST_TAKEN`, then the rest."""
+    def rank(item: pytest.Item) -> int:
         module = item.module.__name__.rsplit(".", 1)[-1] if item.module else ""
-        group = ("processes" if module in CROSS_PROCESS
-                 else "second" if module in SECOND_WORKER else "first")
-        item.add_marker(pytest.mark.xdist_group(group))
+        return FIRST_TAKEN.index(module) if module in FIRST_TAKEN else len(FIRST_TAKEN)
+
+    items.sort(key=rank)  # stable: each module's tests keep their order
+
 
 #: The painting pass's first stroke (4.5 s: the base 80 deg at up to 60 deg/s, the shoulder's
 #: step, the wrist counter-rotating, from the same start pose), for tests of what a session
