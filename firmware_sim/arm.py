@@ -151,7 +151,7 @@ class _MotorJoint:
     @property
     def angle_deg(self) -> float:
         """True joint angle [deg]."""
-        return math.degrees(self._arm.qpos(self._index))
+        return self._arm.angles_deg[self._index]
 
     @property
     def velocity_dps(self) -> float:
@@ -189,6 +189,11 @@ class MujocoArm(Arm):
         A plant with an ``[arm]`` table; its joints are `MotorJointConfig`.
     angles_deg : sequence of float
         Initial joint angles [deg]; the arm starts at rest.
+
+    Attributes
+    ----------
+    angles_deg : list of float
+        Each joint's angle as the last step left it [deg].
     """
 
     def __init__(self, plant: PlantConfig, angles_deg: Sequence[float]) -> None:
@@ -223,6 +228,7 @@ class MujocoArm(Arm):
         for adr, angle in zip(self._qadr, angles_deg, strict=True):
             self.data.qpos[adr] = math.radians(angle)
         mujoco.mj_forward(self.model, self.data)
+        self._read_angles(self.data.qpos.tolist())
         self.joints: list[_MotorJoint] = [
             _MotorJoint(self, i, c) for i, c in enumerate(self.configs)]
 
@@ -235,6 +241,11 @@ class MujocoArm(Arm):
         self.data = self._mujoco.MjData(model) if data is None else data
         self._qpos, self._qvel = self.data.qpos, self.data.qvel
         self._ctrl, self._force = self.data.ctrl, self.data.qfrc_applied
+
+    def _read_angles(self, qpos: list[float]) -> None:
+        # The drives, the hand and the truth read each angle several times a tick: in degrees
+        # once per step.
+        self.angles_deg = [math.degrees(qpos[adr]) for adr in self._qadr]
 
     def qpos(self, index: int) -> float:
         """Angle of joint ``index`` [rad]."""
@@ -288,8 +299,9 @@ class MujocoArm(Arm):
         for qadr, dof, low, high in self._limits:
             angle = angles[qadr]
             if angle < low or angle > high:
-                qpos[qadr] = low if angle < low else high
+                qpos[qadr] = angles[qadr] = low if angle < low else high
                 qvel[dof] = 0.0
+        self._read_angles(angles)
 
     def mount_payload(self, payload_kg: float) -> None:
         """Change the mass at the tool (0 takes it off), the arm's motion carried over."""
@@ -301,6 +313,7 @@ class MujocoArm(Arm):
         model.eq_data[:] = self.model.eq_data
         self._mujoco.mj_forward(model, data)
         self._use(model, data)
+        self._read_angles(data.qpos.tolist())
         self.payload_kg = payload_kg
         self._dt = math.nan  # the new model's timestep is set at the next step
 
