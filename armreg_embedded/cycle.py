@@ -429,6 +429,7 @@ class HostCycle:
         self._feedback_hooks: list[FeedbackHook] = []
         self._frame_hooks: list[FrameHook] = []
         self._cycle_hooks: list[CycleHook] = []
+        self._end_hooks: list[CycleHook] = []
         self._failure_hooks: list[FailureHook] = []
         self._estop_requested = threading.Event()
         self._builder = FrameBuilder(self.owner)
@@ -469,6 +470,14 @@ class HostCycle:
     def subscribe_cycles(self, hook: CycleHook) -> Subscription[CycleHook]:
         """Call ``hook(now)`` once a cycle, frames in and before the decision, until cancelled."""
         return Subscription(self._cycle_hooks, hook)
+
+    def subscribe_cycle_ends(self, hook: CycleHook) -> Subscription[CycleHook]:
+        """Call ``hook(now)`` once a cycle, its frames out, until cancelled: the cycle's log step.
+
+        ``now`` is the cycle's decision time, s. What the hook does cannot delay the
+        cycle's set-points (a log's hand-over to its writer).
+        """
+        return Subscription(self._end_hooks, hook)
 
     def subscribe_failures(self, hook: FailureHook) -> Subscription[FailureHook]:
         """Call ``hook(failure)`` with every bus failure, before it is raised, until cancelled."""
@@ -715,9 +724,10 @@ class HostCycle:
     # -- the cycle ---------------------------------------------------------------------------
 
     def once(self, decide: Callable[[Seconds], bool]) -> bool:
-        """Run one cycle: a requested E-stop, receive, cycle hooks, ``decide(now)``, transmit.
+        """Run one cycle: a requested E-stop, receive, cycle hooks, ``decide(now)``, transmit, log.
 
-        Transmits unless ``decide`` says it is done.
+        Transmits unless ``decide`` says it is done; the cycle-end hooks
+        (:meth:`subscribe_cycle_ends`, the log's step) run either way.
 
         Parameters
         ----------
@@ -736,10 +746,12 @@ class HostCycle:
         now = self._decided = self.clock.now()
         for hook in self._cycle_hooks:
             hook(now)
-        if decide(now):
-            return True
-        self.transmit()  # what decide() commanded goes out in the same cycle
-        return False
+        done = decide(now)
+        if not done:
+            self.transmit()  # what decide() commanded goes out in the same cycle
+        for hook in self._end_hooks:
+            hook(now)
+        return done
 
     def next_cycle_after(self, now: Seconds) -> Seconds:
         """Return when the next cycle is due after ``now``, s.

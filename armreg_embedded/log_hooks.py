@@ -32,11 +32,16 @@ class LogHooks:
         self._clients = cycle.clients
         self._say = say
         self._subscriptions = (cycle.subscribe_frames(self.frame),
-                               cycle.subscribe_feedback(self.joint_state))
+                               cycle.subscribe_feedback(self.joint_state),
+                               cycle.subscribe_cycle_ends(self.cycle_end))
 
     def frame(self, msg: can.Message, tx: bool) -> None:
         """Log a raw frame, sent (``tx``) or received, at the time it passes."""
         self._log.frame(msg, tx, self._clock.now())
+
+    def cycle_end(self, now: float) -> None:
+        """Hand what the cycle logged to the log's writer, if due: its frames are out."""
+        self._log.mcap.hand_over()
 
     def joint_state(self, node: NodeId, feedback: Feedback) -> None:
         """Log a joint's state at a feedback: angle, set-point last sent, error, voltage, …."""

@@ -148,8 +148,10 @@ class SessionLog:
         started = datetime.datetime.now(datetime.UTC)
         self.session_id = started.strftime("%Y%m%dT%H%M%S.%fZ")
         self.started = started.isoformat()
+        # Handed over at the host cycle's end (LogHooks), not in the middle of its frames.
         self.mcap = McapLog(log_dir / f"armreg-{self.session_id}.mcap",
-                            time_origin_ns=time_origin_ns, profile="armreg")
+                            time_origin_ns=time_origin_ns, profile="armreg",
+                            paced_by_caller=True)
         self.mcap.metadata("armreg", {
             "session": self.session_id, "started": self.started,
             "software_version": __version__, "dbc_sha256": protocol.dbc_sha256(),

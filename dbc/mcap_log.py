@@ -376,6 +376,10 @@ class McapLog:
         ``zstd``, ``lz4`` or ``none``; :data:`COMPRESSION` when None.
     chunk_size : int
         Uncompressed bytes at which a chunk is finished before the next flush.
+    paced_by_caller : bool
+        The caller hands the batch over itself when it suits it (:meth:`hand_over`, a
+        control loop once its cycle's frames are out); a write hands it over only if the
+        caller has not for a second :data:`SEND_INTERVAL`, or at :data:`BATCH_ITEMS`.
 
     Raises
     ------
@@ -384,7 +388,8 @@ class McapLog:
     """
 
     def __init__(self, path: Path, time_origin_ns: int | None = None, profile: str = "",
-                 compression: str | None = None, chunk_size: int = CHUNK_SIZE) -> None:
+                 compression: str | None = None, chunk_size: int = CHUNK_SIZE,
+                 paced_by_caller: bool = False) -> None:
         self.path = path
         self.active_path = path.with_name(path.name + ACTIVE_SUFFIX)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -412,6 +417,8 @@ class McapLog:
         self._hand_over = threading.Lock()
         self._batch: deque[Item] = deque()
         self._due = time.monotonic() + SEND_INTERVAL
+        # How long after it is due a write hands the batch over.
+        self._write_grace = SEND_INTERVAL if paced_by_caller else 0.0
         self._failure: str | None = None
         self._closed = False
         #: Times a hand-over had to wait for the writer, and for how long in all, s.
@@ -506,7 +513,23 @@ class McapLog:
             self._raise_unusable()
         batch = self._batch
         batch.append(item)
-        if len(batch) >= BATCH_ITEMS or time.monotonic() >= self._due:
+        if len(batch) >= BATCH_ITEMS or time.monotonic() >= self._due + self._write_grace:
+            self._send()
+
+    @property
+    def pending(self) -> int:
+        """Messages written and not yet handed to the writer (what a crash now would lose)."""
+        return len(self._batch)
+
+    def hand_over(self) -> None:
+        """Hand the batch to the writer if it is due (every :data:`SEND_INTERVAL`).
+
+        Raises
+        ------
+        LogWriteError
+            If the writer has failed, or the log is closed.
+        """
+        if self._batch and time.monotonic() >= self._due:
             self._send()
 
     def _send(self, closing: bool = False) -> None:

@@ -307,6 +307,22 @@ def test_set_points_on_change_go_out_only_when_they_change(
     assert len(_sent(bus, "SETPOINT")) == 4
 
 
+def test_the_log_step_ends_each_cycle_after_its_frames_are_out(
+        scripted: tuple[HostCycle, can.BusABC]) -> None:
+    cycle, bus = scripted
+    cycle.policy = SendPolicy.STREAM
+    ends: list[tuple[float, int]] = []  # each end hook's time and the frames out by then
+    with cycle.subscribe_cycle_ends(lambda now: ends.append((now, len(bus.sent)))):
+        _cycles(cycle, 3, {n: SetPoint(1.0) for n in NODES})
+        assert cycle.once(lambda now: True)  # done: nothing sent, the log step runs still
+    _cycles(cycle, 1, {n: SetPoint(1.0) for n in NODES})  # unsubscribed on leaving the with
+    per_cycle = len(NODES)
+    # The first cycle's heartbeat and every cycle's set-points were out before its end.
+    assert [count for _, count in ends] == [
+        per_cycle + 1, 2 * per_cycle + 1, 3 * per_cycle + 1, 3 * per_cycle + 1]
+    assert [now for now, _ in ends] == pytest.approx([k * CYCLE for k in range(4)])
+
+
 def test_heartbeat_goes_out_at_the_dbc_period(scripted: tuple[HostCycle, can.BusABC]) -> None:
     cycle, bus = scripted
     heartbeat = period("HOST_HEARTBEAT")

@@ -11,6 +11,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import can
@@ -21,6 +22,7 @@ from mcap.reader import make_reader
 from armreg_embedded.logs.read import LogError, SessionLogFile
 from armreg_embedded.salvage import salvage
 from armreg_embedded.session_log import SessionLog
+from dbc import mcap_log
 from dbc.mcap_log import SEND_INTERVAL, LogWriteError, McapLog, encode_json
 
 SCHEMA = {"title": "test.Count", "type": "object"}
@@ -185,6 +187,38 @@ def test_a_writer_that_falls_behind_holds_up_the_caller_but_loses_nothing(
     log.close()
     assert log.stalls > 0 and log.stalled_s >= 0.2
     assert [m[3] for m in _read(tmp_path / "x.mcap")] == payloads
+
+
+@pytest.mark.parametrize("paced_by_caller", [False, True], ids=["by its writes", "by its caller"])
+def test_a_log_hands_its_batch_over_as_paced(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                              paced_by_caller: bool) -> None:
+    log = McapLog(tmp_path / "x.mcap", time_origin_ns=0, paced_by_caller=paced_by_caller)
+    start, elapsed = time.monotonic(), [0.0]  # the log's clock, moved by hand from here
+    monkeypatch.setattr(mcap_log, "time", SimpleNamespace(monotonic=lambda: start + elapsed[0]))
+    written = 0
+
+    def write() -> None:
+        nonlocal written
+        log.write("/t", SCHEMA, written * 1e-3, {"i": written})
+        written += 1
+
+    write()
+    assert log.pending == 3  # schema, channel, message: the interval has not run out
+    elapsed[0] = 1.5 * SEND_INTERVAL
+    write()  # due: a log paced by its writes hands over now, one paced by its caller waits
+    assert log.pending == (4 if paced_by_caller else 0)
+    log.hand_over()
+    assert log.pending == 0
+    elapsed[0] += 0.5 * SEND_INTERVAL
+    write()
+    log.hand_over()  # an interval has not passed since the last hand-over
+    assert log.pending == 1
+    elapsed[0] += 2.1 * SEND_INTERVAL
+    write()  # twice the interval without the caller's hand-over: the write does it
+    assert log.pending == 0
+    monkeypatch.undo()
+    log.close()
+    assert [m[3]["i"] for m in _read(tmp_path / "x.mcap")] == list(range(written))
 
 
 def test_several_threads_write_one_log(tmp_path: Path) -> None:
