@@ -708,8 +708,14 @@ class HostCycle:
         self._poll_feedback_delay(now)
 
     def send_heartbeat(self) -> None:
-        """Send the heartbeat now; the next is due one heartbeat period later."""
-        self._next_heartbeat = self.clock.now() + self._heartbeat_period
+        """Send the heartbeat now; the next is due one heartbeat period after this one was due.
+
+        Heartbeats thus keep the DBC's rate on average, whatever the cycles' phase; one sent
+        out of turn, or a period late, starts the schedule again from now.
+        """
+        now, period = self.clock.now(), self._heartbeat_period
+        due = self._next_heartbeat + period
+        self._next_heartbeat = due if now < due <= now + period else now + period
         self.send(self.build("HOST_HEARTBEAT", None, host_state=self._host_state(),
                              owner=self.owner))
 

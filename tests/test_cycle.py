@@ -335,6 +335,22 @@ def test_heartbeat_goes_out_at_the_dbc_period(scripted: tuple[HostCycle, can.Bus
     assert isinstance(decoded, protocol.Frame) and decoded.signals["host_state"] == 3
 
 
+def test_heartbeats_keep_the_dbc_rate_when_the_cycles_do_not_divide_it(
+        bench: ModuleType) -> None:
+    bus, clock = bench.ScriptedBus(), bench.SteppedClock()
+    cycle = HostCycle(bus, clock, NODES, host_state=lambda: 3)
+    heartbeat, every = period("HOST_HEARTBEAT"), 0.003  # 50 ms is no whole number of cycles
+    while clock.now() < 20 * heartbeat:
+        cycle.once(lambda now: False)
+        clock.wait_until(clock.now() + every)
+    stamps = np.array([b.timestamp for b in _sent(bus, "HOST_HEARTBEAT")])
+    bus.shutdown()
+    # Each goes at the first cycle after it is due: late by less than a cycle, never drifting
+    # (from now, each would go a period after the last and a cycle's share later: 51 ms).
+    late = stamps - heartbeat * np.arange(stamps.size)
+    assert stamps.size == 20 and np.all((late >= 0) & (late < every)), late
+
+
 def _good_and_short(bench: ModuleType) -> tuple[can.Message, can.Message]:
     """Return a good FEEDBACK frame and the same frame cut to four bytes (a bad DLC)."""
     good, *_ = bench.feedback_frames(FrameBuilder(), 0.0, 5.0)
