@@ -321,21 +321,24 @@ class Session:
             cycle.policy = SendPolicy.ON_CHANGE
 
     def compute(self, work: Callable[[], T]) -> T:
-        """Return ``work()``, a fit or a design, computed while the host cycle goes on.
+        """Return ``work()``, computed while the host cycle goes on.
+
+        The work is a fit, a design, or a route read, stored or prepared.
 
         On a clock of its own (real drives, or a simulator in another process) the drives'
         watchdogs trip when the host stops sending, and a fit or a design on a loaded machine
-        takes longer than their timeout: the work runs in a thread while this one cycles
-        (heartbeats, the drives' health, E-stop), as :meth:`run` does. Where time waits for the
-        host (the embedded simulator) the work runs here, and a simulated session is the same
-        from run to run.
+        takes longer than their timeout, as a long route's file can on a slow disk: the work
+        runs in a thread while this one cycles (heartbeats, the drives' health, E-stop), as
+        :meth:`run` does. Where time waits for the host (the embedded simulator), or before
+        :meth:`start` (no drive follows this host yet), the work runs here, and a simulated
+        session is the same from run to run.
 
         Raises
         ------
         PhaseError, BusFailedError
             As :meth:`run`; the work's result is then dropped.
         """
-        if self.clock.waits_for_host:
+        if self.clock.waits_for_host or not self.discovered:
             return work()
         pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="armreg-compute")
         try:

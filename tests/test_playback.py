@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import threading
+import time
+from collections.abc import Callable, Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -11,6 +13,7 @@ import pytest
 
 from armreg_embedded.design import DesignSpec, design_pid
 from armreg_embedded.identify import paper_plan
+from armreg_embedded.phases import playback as playback_phase
 from armreg_embedded.phases.design import DesignRunner, drive_gains
 from armreg_embedded.phases.identify import IdentifyRunner
 from armreg_embedded.phases.playback import PlaybackRunner
@@ -22,7 +25,8 @@ from armreg_embedded.session import DataPaths, Session
 from armreg_embedded.simulator import EmbeddedConnection, open_embedded
 from armreg_embedded.supervisor import SupervisorState
 from dbc import protocol
-from dbc.protocol import PowerState
+from dbc.protocol import FaultCode, PowerState
+from dbc.timing import watchdog_default
 from firmware_sim.plant import load_plant
 from tests.conftest import true_models
 from tests.test_session import PLANT_P_GAINS, PLANT_SPECS, PLANTS
@@ -159,6 +163,40 @@ def test_jogging_teaches_a_route_that_holds_between_jogs(
     assert travel[2] == pytest.approx(-10.0, abs=0.3)
     assert abs(travel[1]) < 0.01
     assert RouteStore(session.paths.routes).load("jogged").q.shape == route.q.shape
+
+
+def test_routes_are_stored_read_and_prepared_while_the_host_cycles(
+        ready: tuple[Session, EmbeddedConnection], monkeypatch: pytest.MonkeyPatch) -> None:
+    """On a clock of its own (real drives), a taught route's file written to a slow disk, the
+    file a playback reads and its preparation do not starve the drives' watchdogs."""
+    session, connection = ready
+    clock = connection.clock
+    monkeypatch.setattr(clock, "waits_for_host", False)
+    timeout = watchdog_default()
+    slowed: list[str] = []
+
+    def slowly(work: Callable[..., object]) -> Callable[..., object]:
+        def slow(*args: object) -> object:  # twice the watchdog's timeout of session time
+            slowed.append(threading.current_thread().name)
+            until, given_up = clock.now() + 2 * timeout, time.monotonic() + 20.0
+            while clock.now() < until:  # which passes only while the host cycles
+                if time.monotonic() > given_up:
+                    raise TimeoutError("session time stood still: the host did not cycle")
+                time.sleep(0.001)
+            return work(*args)
+        return slow
+
+    monkeypatch.setattr(RouteStore, "save", slowly(RouteStore.save))
+    monkeypatch.setattr(RouteStore, "load", slowly(RouteStore.load))
+    monkeypatch.setattr(playback_phase, "prepare", slowly(playback_phase.prepare))
+    TeachRunner(session).run("jogged", jog=[JogMove(1, +1, 0.2)])
+    playback = PlaybackRunner(session)
+    playback.select("jogged")
+    playback.run()
+    assert len(slowed) == 3 and all(name.startswith("armreg-compute") for name in slowed)
+    assert [(d.state, d.fault) for d in connection.simulator.rack.drives] == [
+        (PowerState.ENABLED, FaultCode.NONE)] * 3
+    assert session.state is SupervisorState.IDLE
 
 
 def test_route_store_round_trip_and_bad_files(tmp_path: Path) -> None:

@@ -58,8 +58,9 @@ class PlaybackRunner(PhaseRunner):
 
     def select(self, name: str) -> Route:
         """Take a stored route as the one to play back."""
-        self.session.route = self.session.routes.load(name)
-        return self.session.route
+        s = self.session
+        s.route = s.compute(lambda: s.routes.load(name))
+        return s.route
 
     def run(self, override: float = 1.0, feedforward: bool = True,
             tolerance: float = PATH_TOLERANCE, operator: Operator | None = None) -> PlaybackResult:
@@ -92,7 +93,7 @@ class PlaybackRunner(PhaseRunner):
         cycle = s.drives.cycle
         limits = [self.limits(n) for n in nodes]
         try:
-            trajectory = prepare(route, limits, cycle.period, override)
+            trajectory = s.compute(lambda: prepare(route, limits, cycle.period, override))
         except PlaybackError as exc:
             s.supervisor.finish(f"playback refused: {exc}")
             raise

@@ -81,13 +81,18 @@ class TeachRunner(PhaseRunner):
                 self._jog(jog if callable(jog) else ScriptedJog(jog))
         self._hold()
         period = drives.read_param(drives.nodes[0], "feedback_period")
-        route = recorder.route(name, period, {
-            "taught_by": how, **s.provenance(), "bus": s.connection.description})
-        s.routes.save(route)
-        s.route = route
-        s.log.record("/teach/route", ROUTE, s.clock.now(),
-                     {"name": name, **route.info, "t": route.t.tolist(),
-                      "q": route.q.tolist()})
+        info = {"taught_by": how, **s.provenance(), "bus": s.connection.description}
+        taught = s.clock.now()
+
+        def store() -> Route:  # a long route's file takes longer than the drives' watchdog
+            route = recorder.route(name, period, info)
+            s.routes.save(route)
+            s.log.record("/teach/route", ROUTE, taught,
+                         {"name": name, **route.info, "t": route.t.tolist(),
+                          "q": route.q.tolist()})
+            return route
+
+        route = s.route = s.compute(store)
         s.supervisor.finish(f"route {name!r} taught: {len(route.t)} samples, "
                             f"{route.duration:.2f} s, stored")
         return route
