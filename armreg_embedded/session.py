@@ -16,6 +16,7 @@ import dataclasses
 import datetime
 import gc
 import json
+import sys
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -39,6 +40,9 @@ from dbc.typechecking import NodeId, Seconds
 
 #: Longest a whole phase may run, s of session time.
 PHASE_TIMEOUT = 3600.0
+#: The interpreter's thread switch interval on a clock of its own, s (``sys.setswitchinterval``):
+#: a tenth of the host cycle, so no thread beside the cycle holds it up for longer.
+REALTIME_SWITCH_INTERVAL = 0.0002
 
 T = TypeVar("T")
 
@@ -134,6 +138,11 @@ class Session:
             # drives' watchdog. (Virtual time has no deadline to miss.)
             gc.collect()
             gc.freeze()
+            # A thread that wants the GIL back (the cycle after each of its waits and
+            # syscalls) waits this long for one that computes or draws: 5 ms by default,
+            # several times a cycle, which starved the drives' heartbeats while a route was
+            # read beside the cycle (Session.compute).
+            sys.setswitchinterval(REALTIME_SWITCH_INTERVAL)
         self.drives.discover()
         self._reset_lost_host()
         for node in self.drives.nodes:
