@@ -5,6 +5,7 @@ from __future__ import annotations
 import importlib.util
 import os
 import sys
+import time
 from collections.abc import Callable, Iterator
 from contextlib import ExitStack
 from dataclasses import dataclass, field
@@ -14,6 +15,7 @@ from types import ModuleType
 import can
 import pytest
 
+from armreg_embedded.connection import TimeBase
 from dbc import protocol
 from dbc.protocol import DriveCommand, DriveMode, Frame, FrameBuilder, FrameChecker
 from firmware_sim.arm import REPRESENTATIVE_POSE_DEG, MujocoArm
@@ -172,6 +174,19 @@ def kind_and_node(name: str) -> tuple[str, int | None]:
         head, kind = name.split("_", 1)
         return kind, int(head[5:])
     return name, None
+
+
+def wait_for_session_time(clock: TimeBase, t: float, what: str, patience: float = 20.0) -> None:
+    """From a thread beside the host's, wait until session time reaches ``t``, s.
+
+    Session time passes only while the host cycles: a host that does not leaves it still,
+    and the wait gives up after ``patience`` s of wall time with ``TimeoutError`` naming ``what``.
+    """
+    given_up = time.monotonic() + patience
+    while clock.now() < t:
+        if time.monotonic() > given_up:
+            raise TimeoutError(f"session time stood still while {what}")
+        time.sleep(0.001)
 
 
 def load_tool(path: Path) -> ModuleType:

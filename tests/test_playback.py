@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import threading
-import time
 from collections.abc import Callable, Iterator
 from dataclasses import replace
 from pathlib import Path
@@ -28,7 +27,7 @@ from dbc import protocol
 from dbc.protocol import FaultCode, PowerState
 from dbc.timing import watchdog_default
 from firmware_sim.plant import load_plant
-from tests.conftest import true_models
+from tests.conftest import true_models, wait_for_session_time
 from tests.test_session import PLANT_P_GAINS, PLANT_SPECS, PLANTS
 
 WELD_SEAM = Path(__file__).parent / "data" / "hand" / "weld_seam.csv"
@@ -178,11 +177,7 @@ def test_routes_are_stored_read_and_prepared_while_the_host_cycles(
     def slowly(work: Callable[..., object]) -> Callable[..., object]:
         def slow(*args: object) -> object:  # twice the watchdog's timeout of session time
             slowed.append(threading.current_thread().name)
-            until, given_up = clock.now() + 2 * timeout, time.monotonic() + 20.0
-            while clock.now() < until:  # which passes only while the host cycles
-                if time.monotonic() > given_up:
-                    raise TimeoutError("session time stood still: the host did not cycle")
-                time.sleep(0.001)
+            wait_for_session_time(clock, clock.now() + 2 * timeout, work.__name__)
             return work(*args)
         return slow
 

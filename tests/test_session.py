@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import shutil
 import threading
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -36,6 +35,7 @@ from dbc.protocol import DriveMode, PowerState
 from dbc.timing import watchdog_default
 from firmware_sim.arm import REPRESENTATIVE_POSE_DEG, MujocoArm
 from firmware_sim.plant import load_plant
+from tests.conftest import wait_for_session_time
 
 PLANTS = Path(__file__).parent / "data" / "plants"
 #: P gains each test plant is identified with (chosen for the plant, as an integrator would).
@@ -340,11 +340,7 @@ def test_the_host_cycles_while_it_computes_on_a_clock_of_its_own(
         timeout = watchdog_default()
 
         def fit() -> int:
-            given_up = time.monotonic() + 30.0  # the host not cycling leaves time still
-            while clock.now() < before + 3 * timeout:
-                if time.monotonic() > given_up:
-                    raise TimeoutError("session time stood still while the host computed")
-                time.sleep(0.001)
+            wait_for_session_time(clock, before + 3 * timeout, "the host computed", 30.0)
             return threading.get_ident()
 
         assert s.compute(fit) != host

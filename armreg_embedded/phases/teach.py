@@ -84,7 +84,7 @@ class TeachRunner(PhaseRunner):
         info = {"taught_by": how, **s.provenance(), "bus": s.connection.description}
         taught = s.clock.now()
 
-        def store() -> Route:  # a long route's file takes longer than the drives' watchdog
+        def store() -> Route:  # a long route's file can take longer than the drives' watchdog
             route = recorder.route(name, period, info)
             s.routes.save(route)
             s.log.record("/teach/route", ROUTE, taught,
