@@ -164,10 +164,11 @@ def test_jogging_teaches_a_route_that_holds_between_jogs(
     assert RouteStore(session.paths.routes).load("jogged").q.shape == route.q.shape
 
 
-def test_routes_are_stored_read_and_prepared_while_the_host_cycles(
+def test_routes_are_stored_read_prepared_and_reported_while_the_host_cycles(
         ready: tuple[Session, EmbeddedConnection], monkeypatch: pytest.MonkeyPatch) -> None:
     """On a clock of its own (real drives), a taught route's file written to a slow disk, the
-    file a playback reads and its preparation do not starve the drives' watchdogs."""
+    file a playback reads, its preparation and the playback's report do not starve the
+    drives' watchdogs."""
     session, connection = ready
     clock = connection.clock
     monkeypatch.setattr(clock, "waits_for_host", False)
@@ -184,11 +185,12 @@ def test_routes_are_stored_read_and_prepared_while_the_host_cycles(
     monkeypatch.setattr(RouteStore, "save", slowly(RouteStore.save))
     monkeypatch.setattr(RouteStore, "load", slowly(RouteStore.load))
     monkeypatch.setattr(playback_phase, "prepare", slowly(playback_phase.prepare))
+    monkeypatch.setattr(Playback, "report", slowly(Playback.report))
     TeachRunner(session).run("jogged", jog=[JogMove(1, +1, 0.2)])
     playback = PlaybackRunner(session)
     playback.select("jogged")
     playback.run()
-    assert len(slowed) == 3 and all(name.startswith("armreg-compute") for name in slowed)
+    assert len(slowed) == 4 and all(name.startswith("armreg-compute") for name in slowed)
     assert [(d.state, d.fault) for d in connection.simulator.rack.drives] == [
         (PowerState.ENABLED, FaultCode.NONE)] * 3
     assert session.state is SupervisorState.IDLE

@@ -134,7 +134,7 @@ class PlaybackRunner(PhaseRunner):
                 raise
         self._restore_weights()
         result = PlaybackResult(route.name, override, feedforward, trajectory.scale,
-                                run.report(), run)
+                                s.compute(run.report), run)
         s.log.record("/playback/report", PLAYBACK_REPORT, s.clock.now(), result.record())
         s.supervisor.finish(f"playback of {name!r} done")
         return result
