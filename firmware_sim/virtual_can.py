@@ -21,7 +21,6 @@ from dbc.protocol import frame_bits
 @dataclass
 class _Queued:
     ready: float
-    order: int
     msg: can.Message
     sender: VirtualPort
 
@@ -59,7 +58,6 @@ class VirtualCanNetwork:
         self._waiting: list[_Queued] = []
         self._in_flight: _InFlight | None = None
         self._idle_from = 0.0
-        self._order = 0
         self._durations: dict[tuple[int, bool], float] = {}
 
     def port(self, name: str) -> VirtualPort:
@@ -75,8 +73,7 @@ class VirtualCanNetwork:
 
     def submit(self, msg: can.Message, sender: VirtualPort) -> None:
         """Queue a frame for transmission at the current virtual time."""
-        self._order += 1
-        self._waiting.append(_Queued(self.now, self._order, msg, sender))
+        self._waiting.append(_Queued(self.now, msg, sender))
         self._start_next(self.now)
 
     def deliver_until(self, t: float) -> None:

@@ -320,7 +320,7 @@ class PendantController:
                 return str(exc)
         run = {Job.IDENTIFY: self._identify, Job.DESIGN: self._design,
                Job.PLAYBACK: self._play, Job.RESET: self._reset,
-               Job.LOAD_GAINS: self._load_gains}.get(job)
+               Job.LOAD_GAINS: Session.load_gains}.get(job)
         if job in (Job.TEACH, Job.JOG):
             self._teach_stop = False
             jog = self._jog = _PendantJog(lambda: self._teach_stop) if job is Job.JOG else None
@@ -547,9 +547,6 @@ class PendantController:
             session.note("info", f"joint {node} step {amplitude:.3g} deg: overshoot "
                                  f"{check.overshoot_pct:.2f} %, ts "
                                  f"{check.settling_time_s:.3f} s")
-
-    def _load_gains(self, session: Session) -> None:
-        session.load_gains()
 
     def _teach(self, session: Session, name: str, jog: _PendantJog | None) -> None:
         from armreg_embedded.phases.teach import TeachRunner
