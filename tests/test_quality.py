@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import os
 import shutil
 import subprocess
 import sys
@@ -13,7 +14,13 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.parametrize("tool", [["ruff", "check", "."], ["mypy"]])
+#: mypy's cache outside the work tree, so a fresh clone on a machine that has checked the code
+#: before analyses only what changed (13 s of CPU otherwise). A cached module whose source has
+#: another path or time stamp is taken only if the source's hash matches the cached one's.
+MYPY_CACHE = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "armreg" / "mypy"
+
+
+@pytest.mark.parametrize("tool", [["ruff", "check", "."], ["mypy", "--cache-dir", str(MYPY_CACHE)]])
 def test_tool_is_clean(tool: list[str]) -> None:
     if shutil.which(tool[0]) is None and not (Path(sys.executable).parent / tool[0]).exists():
         pytest.skip(f"{tool[0]} is not installed (it is in the test extra)")
