@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import functools
 import json
@@ -45,6 +46,7 @@ from armreg_embedded.salvage import salvage, salvage_leftovers
 from armreg_embedded.session import DataPaths, Session
 from armreg_embedded.simulator import open_embedded
 from dbc import protocol
+from dbc.mcap_log import McapLog
 from firmware_sim.plant import load_plant
 from firmware_sim.rack import DriveRack
 from firmware_sim.realtime import run_realtime
@@ -307,6 +309,31 @@ def test_csv_export_has_a_row_per_message_and_the_step_series(log: SessionLogFil
     rows = steps[0].read_text(encoding="utf-8").splitlines()
     assert rows[0] == "t,y" and len(rows) == len(first["t"]) + 1
     assert (tmp_path / "teach_route" / "0000.csv").read_text().startswith("t,q[0],q[1],q[2]\n")
+
+
+def test_csv_export_pads_the_rows_of_a_topic_whose_fields_change(tmp_path: Path) -> None:
+    # Fields that come later, go missing, nest or repeat in another order: each message is
+    # one row under the header of every column the topic ever had, its absent cells empty.
+    schema = {"type": "object", "title": "test.Varied"}
+    messages = [{"a": 1, "ok": True, "data": [1, 2]},
+                {"a": 2, "ok": False, "data": [3, 4], "extra": {"x": 0.5}},
+                {"ok": True, "a": 3},
+                {"a": 4, "ok": True, "data": [5, 6]}]
+    with McapLog(tmp_path / "varied.mcap", time_origin_ns=0) as mcap:
+        for i, message in enumerate(messages):
+            mcap.write("/varied", schema, 0.1 * i, message)
+        mcap.write("/fixed", schema, 0.5, {"b": 1})
+    with SessionLogFile(tmp_path / "varied.mcap") as opened:
+        export_csv(opened, tmp_path / "csv")
+    with open(tmp_path / "csv" / "varied.csv", newline="", encoding="utf-8") as stream:
+        rows = list(csv.reader(stream))
+    assert rows[0] == ["log_time_ns", "publish_time_ns", "t_s", "a", "ok", "data[0]", "data[1]",
+                       "extra.x"]
+    assert [row[3:] for row in rows[1:]] == [["1", "1", "1", "2", ""], ["2", "0", "3", "4", "0.5"],
+                                             ["3", "1", "", "", ""], ["4", "1", "5", "6", ""]]
+    assert [row[:3] for row in rows[1:]][2] == [str(200_000_000)] * 2 + ["0.2"]
+    fixed = (tmp_path / "csv" / "fixed.csv").read_bytes()
+    assert fixed == b"log_time_ns,publish_time_ns,t_s,b\r\n500000000,500000000,0.5,1\r\n"
 
 
 def test_candump_export_reads_back_frame_for_frame(session_log: SessionRun, tmp_path: Path) -> None:

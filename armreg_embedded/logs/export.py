@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import itertools
+import shutil
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -14,30 +15,30 @@ from armreg_embedded.logs.read import SessionLogFile
 SHORT_LIST = 8
 
 
-def _flatten(record: dict[str, Any], prefix: str = "") -> tuple[dict[str, Any],
-                                                                 dict[str, list[Any]]]:
-    """Split a message into flat cells and its long lists (series).
+def _flatten(record: dict[str, Any], cells: dict[str, Any], series: dict[str, list[Any]],
+             prefix: str = "") -> None:
+    """Split a message into flat cells and its long lists (series), added to the two given.
 
     Nested objects become dotted columns, short lists (up to SHORT_LIST items, like a CAN
-    payload) one column per item ``name[i]``; longer lists are returned apart as series.
-    Booleans become 0 and 1, which plotting tools read as numbers.
+    payload) one column per item ``name[i]``; longer lists go apart as series. Booleans
+    become 0 and 1, which plotting tools read as numbers.
     """
-    cells: dict[str, Any] = {}
-    series: dict[str, list[Any]] = {}
+    # The values are JSON's own types, so type() tells them apart exactly, at half the
+    # cost of isinstance: a long session's export flattens millions of messages.
     for key, value in record.items():
-        name = f"{prefix}{key}"
-        if isinstance(value, dict):
-            inner, inner_series = _flatten(value, f"{name}.")
-            cells.update(inner)
-            series.update(inner_series)
-        elif isinstance(value, list) and len(value) > SHORT_LIST:
-            series[name] = value
-        elif isinstance(value, list):
-            cells.update({f"{name}[{i}]": int(v) if isinstance(v, bool) else v
-                          for i, v in enumerate(value) if not isinstance(v, dict | list)})
+        kind = type(value)
+        if kind is dict:
+            _flatten(value, cells, series, f"{prefix}{key}.")
+        elif kind is list:
+            name = prefix + key
+            if len(value) > SHORT_LIST:
+                series[name] = value
+                continue
+            for i, item in enumerate(value):
+                if type(item) is not dict and type(item) is not list:
+                    cells[f"{name}[{i}]"] = int(item) if type(item) is bool else item
         else:
-            cells[name] = int(value) if isinstance(value, bool) else value  # plottable
-    return cells, series
+            cells[prefix + key] = int(value) if kind is bool else value  # plottable
 
 
 def _series_rows(series: dict[str, list[Any]]) -> tuple[list[str], list[list[Any]]] | None:
@@ -80,15 +81,18 @@ class _TopicCsv:
     """One topic's CSV, written as its messages come, though later ones may bring new fields.
 
     Rows go to a body file with the columns known so far (new columns at the end); the
-    header, known only at the end, is written before the body, each row padded to it.
+    header, known only at the end, is written before the body, each row padded to it (the
+    body copied as it is where every row already has every column).
     """
 
     def __init__(self, path: Path) -> None:
         self.path = path
         self.columns: dict[str, int] = {}
         self.rows = 0
-        # Messages of a topic mostly share their fields: their cell positions are kept.
-        self._layouts: dict[tuple[str, ...], list[int]] = {}
+        # Messages of a topic mostly share their fields: their cell positions are kept,
+        # None where the fields are the first columns in order.
+        self._layouts: dict[tuple[str, ...], tuple[list[int] | None, int]] = {}
+        self._narrowest = 0  # cells in the shortest row written (0: none yet)
         self._body_path = path.with_name(path.name + ".part")
         self._body = open(self._body_path, "w", newline="", encoding="utf-8")  # noqa: SIM115
         self._writer = csv.writer(self._body)
@@ -96,14 +100,21 @@ class _TopicCsv:
     def add(self, row: dict[str, Any]) -> None:
         """Append one message's row (column name to value)."""
         fields = tuple(row)
-        layout = self._layouts.get(fields)
+        if fields in self._layouts:
+            layout, width = self._layouts[fields]
+        else:
+            positions = [self.columns.setdefault(key, len(self.columns)) for key in fields]
+            layout = None if positions == list(range(len(positions))) else positions
+            width = max(positions, default=-1) + 1
+            self._layouts[fields] = layout, width
         if layout is None:
-            layout = [self.columns.setdefault(key, len(self.columns)) for key in fields]
-            self._layouts[fields] = layout
-        cells: list[Any] = [""] * (max(layout) + 1)
-        for position, value in zip(layout, row.values(), strict=True):
-            cells[position] = value
-        self._writer.writerow(cells)
+            self._writer.writerow(row.values())
+        else:
+            cells: list[Any] = [""] * width
+            for position, value in zip(layout, row.values(), strict=True):
+                cells[position] = value
+            self._writer.writerow(cells)
+        self._narrowest = width if not self.rows else min(self._narrowest, width)
         self.rows += 1
 
     def finish(self) -> Path:
@@ -111,8 +122,13 @@ class _TopicCsv:
         self._body.close()
         width = len(self.columns)
         with open(self._body_path, newline="", encoding="utf-8") as body:
-            _write_csv(self.path, list(self.columns),
-                       (cells + [""] * (width - len(cells)) for cells in csv.reader(body)))
+            if self._narrowest == width:
+                with open(self.path, "w", newline="", encoding="utf-8") as stream:
+                    csv.writer(stream).writerow(self.columns)
+                    shutil.copyfileobj(body, stream)
+            else:
+                _write_csv(self.path, list(self.columns),
+                           (cells + [""] * (width - len(cells)) for cells in csv.reader(body)))
         self._body_path.unlink()
         return self.path
 
@@ -141,9 +157,11 @@ def export_csv(log: SessionLogFile, folder: Path) -> list[Path]:
         if message.topic not in topics:
             topics[message.topic] = _TopicCsv(folder / f"{name}.csv")
         out = topics[message.topic]
-        cells, series = _flatten(message.data)
-        row = {"log_time_ns": message.log_time, "publish_time_ns": message.publish_time,
-               "t_s": log.seconds(message.log_time), **cells}
+        row: dict[str, Any] = {"log_time_ns": message.log_time,
+                               "publish_time_ns": message.publish_time,
+                               "t_s": log.seconds(message.log_time)}
+        series: dict[str, list[Any]] = {}
+        _flatten(message.data, row, series)
         series_table = _series_rows(series) if series else None
         if series_table is not None:
             (folder / name).mkdir(exist_ok=True)
