@@ -3,8 +3,9 @@
 The three drives run their 1 kHz loops and send feedback and status at the DBC rates; a
 host streams set-points to all three at the SETPOINT cycle time, sends its heartbeat and
 checks every frame it receives, so the figure is what a virtual-time session gets. Then
-the arm alone: its physics stepped one drive tick at a time with nothing else, the floor
-under whatever the drives, the bus and the host are made to cost.
+two floors under whatever the drives, the bus and the host are made to cost: the arm alone,
+its physics stepped one drive tick at a time with nothing else; and the bus's frames alone,
+each built and checked once again by the codec with nothing around it.
 
 Usage: ``python tools/bench_sim.py [--seconds S] [--plant FILE] [--json]``; ``--plant``
 defaults to the paper's arm on MuJoCo (``--plant firmware_sim/arms/paper_joints.toml`` for the
@@ -21,6 +22,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import can
 import mujoco
 
 from dbc import protocol, timing
@@ -28,6 +30,9 @@ from dbc.protocol import DriveCommand, DriveMode, Frame, FrameBuilder, FrameChec
 from firmware_sim.arm import Arm, MujocoArm, physics_substeps
 from firmware_sim.embedded import EmbeddedSimulator
 from firmware_sim.plant import load_plant
+
+#: The benchmark host's owner id (its HOST_HEARTBEAT.owner), in its owner-protected CRCs.
+HOST_OWNER = 1
 
 
 def run(sim_seconds: float, plant_file: Path | None = None) -> dict[str, float]:
@@ -37,15 +42,20 @@ def run(sim_seconds: float, plant_file: Path | None = None) -> dict[str, float]:
     period = timing.period("SETPOINT", nodes[0])
     heartbeat = timing.period("HOST_HEARTBEAT")
     with EmbeddedSimulator(plant) as sim:
-        builder = FrameBuilder(owner=1)
+        builder = FrameBuilder(owner=HOST_OWNER)
         checker = FrameChecker(protocol.frame_ids(nodes, [f"DRIVE{n}" for n in nodes]))
-        bus = sim.host_bus
-        bus.send(builder.build("HOST_HEARTBEAT", None, 0.0, host_state=0, owner=1))
+        carried: list[can.Message] = []  # every frame on the bus, for frames_alone
+
+        def send(msg: can.Message) -> None:
+            carried.append(msg)
+            sim.host_bus.send(msg)
+
+        send(builder.build("HOST_HEARTBEAT", None, 0.0, host_state=0, owner=HOST_OWNER))
         for node in nodes:
-            bus.send(builder.build("PARAM_REQUEST", node, param_id=1, operation=2, value=2.0))
-            bus.send(builder.build("COMMAND", node, command=DriveCommand.SHUTDOWN, mode=0))
-            bus.send(builder.build("COMMAND", node, command=DriveCommand.ENABLE,
-                                   mode=DriveMode.POSITION))
+            send(builder.build("PARAM_REQUEST", node, param_id=1, operation=2, value=2.0))
+            send(builder.build("COMMAND", node, command=DriveCommand.SHUTDOWN, mode=0))
+            send(builder.build("COMMAND", node, command=DriveCommand.ENABLE,
+                               mode=DriveMode.POSITION))
         received = 0
         steps = round(sim_seconds / period)
         beat_every = max(1, round(heartbeat / period))
@@ -53,19 +63,21 @@ def run(sim_seconds: float, plant_file: Path | None = None) -> dict[str, float]:
         for k in range(steps):
             t = k * period
             if k % beat_every == 0:
-                bus.send(builder.build("HOST_HEARTBEAT", None, t, host_state=0, owner=1))
+                send(builder.build("HOST_HEARTBEAT", None, t, host_state=0, owner=HOST_OWNER))
             for node in nodes:
                 angle = 20.0 * math.sin(2 * math.pi * 0.5 * t)
                 speed = 20.0 * math.pi * math.cos(2 * math.pi * 0.5 * t)
-                bus.send(builder.build("SETPOINT", node, t, position=angle, velocity=speed,
-                                       voltage=0.0))
+                send(builder.build("SETPOINT", node, t, position=angle, velocity=speed,
+                                   voltage=0.0))
             sim.advance_to(t + period)
-            while (msg := bus.recv(0.0)) is not None:
+            while (msg := sim.host_bus.recv(0.0)) is not None:
+                carried.append(msg)
                 received += isinstance(checker.check(msg), Frame)
         wall = time.perf_counter() - start
         arm = arm_alone(sim.rack.arm, sim.rack.drives[0].loop_period, round(sim_seconds * 50))
         return {
             **arm,
+            "frames_codec_us_per_sim_ms": frames_alone(carried, steps * period),
             "sim_seconds": steps * period,
             "wall_seconds": wall,
             "sim_seconds_per_wall_second": steps * period / wall,
@@ -73,6 +85,42 @@ def run(sim_seconds: float, plant_file: Path | None = None) -> dict[str, float]:
             "frames_received_by_host": float(received),
             "bus_load_pct": 100.0 * sim.network.busy_time / sim.now,
         }
+
+
+def frames_alone(carried: list[can.Message], sim_seconds: float) -> float:
+    """Build and check again, alone, every frame the bus carried; return µs per simulated ms.
+
+    The codec's part of the floor: on the bus each frame is built once by its sender and
+    checked once by its receiver. Here one builder makes each again from its decoded signals
+    and one checker listening to every ID checks each original; each the best of three runs.
+    """
+    every_id = frozenset(m.frame_id for m in protocol.database().messages)
+    decoded = [FrameChecker(every_id, owner=HOST_OWNER).check(msg) for msg in carried]
+    builds = [(f.kind, f.node_id, f.timestamp,
+               {k: v for k, v in f.signals.items() if k not in ("counter", "crc")})
+              for f in decoded if isinstance(f, Frame)]
+    if len(builds) != len(carried):
+        raise SystemExit("error: a frame the bus carried does not check again")
+
+    def build_all() -> None:
+        builder = FrameBuilder(owner=HOST_OWNER)
+        for kind, node, t, signals in builds:
+            builder.build(kind, node, t, **signals)
+
+    def check_all() -> None:
+        checker = FrameChecker(every_id, owner=HOST_OWNER)
+        for msg in carried:
+            checker.check(msg)
+
+    best = 0.0
+    for run in (build_all, check_all):
+        times = []
+        for _ in range(3):
+            start = time.perf_counter()
+            run()
+            times.append(time.perf_counter() - start)
+        best += min(times)
+    return best / (sim_seconds * 1e3) * 1e6
 
 
 def arm_alone(arm: Arm, tick: float, ticks: int) -> dict[str, float]:
@@ -136,6 +184,8 @@ def main() -> None:
     print(f"the arm alone (physics only, one drive tick per step): "
           f"{figures['arm_alone_us_per_sim_ms']:.1f} µs per simulated ms{mujoco_share} "
           f"(50× real time allows 20 µs for everything)")
+    print(f"the bus's frames alone (each built and checked once again): "
+          f"{figures['frames_codec_us_per_sim_ms']:.1f} µs per simulated ms")
 
 
 if __name__ == "__main__":
