@@ -87,6 +87,16 @@ def run(sim_seconds: float, plant_file: Path | None = None) -> dict[str, float]:
         }
 
 
+def best_seconds(run: Callable[[], object], runs: int) -> float:
+    """Return the shortest wall time of ``runs`` calls of ``run``, s."""
+    best = math.inf
+    for _ in range(runs):
+        start = time.perf_counter()
+        run()
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
 def frames_alone(carried: list[can.Message], sim_seconds: float) -> float:
     """Build and check again, alone, every frame the bus carried; return µs per simulated ms.
 
@@ -112,15 +122,8 @@ def frames_alone(carried: list[can.Message], sim_seconds: float) -> float:
         for msg in carried:
             checker.check(msg)
 
-    best = 0.0
-    for run in (build_all, check_all):
-        times = []
-        for _ in range(3):
-            start = time.perf_counter()
-            run()
-            times.append(time.perf_counter() - start)
-        best += min(times)
-    return best / (sim_seconds * 1e3) * 1e6
+    spent = best_seconds(build_all, 3) + best_seconds(check_all, 3)
+    return spent / (sim_seconds * 1e3) * 1e6
 
 
 def arm_alone(arm: Arm, tick: float, ticks: int) -> dict[str, float]:
@@ -137,12 +140,7 @@ def arm_alone(arm: Arm, tick: float, ticks: int) -> dict[str, float]:
     pushes = [0.0] * len(arm.joints)
 
     def best_us(run: Callable[[], object]) -> float:
-        best = math.inf
-        for _ in range(5):
-            start = time.perf_counter()
-            run()
-            best = min(best, time.perf_counter() - start)
-        return best / (ticks * tick * 1e3) * 1e6
+        return best_seconds(run, 5) / (ticks * tick * 1e3) * 1e6
 
     def through_the_arm() -> None:
         for u in volts:
