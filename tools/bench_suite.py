@@ -66,7 +66,7 @@ def pytest_sessionfinish(session: pytest.Session) -> None:
     folder = os.environ.get(RESULTS_ENV)
     if folder is None:
         return
-    process = os.environ.get("PYTEST_XDIST_WORKER", "controller")
+    process = os.environ.get("PYTEST_XDIST_WORKER", "main")  # no worker: pytest itself
     Path(folder, f"{process}.json").write_text(json.dumps(
         {"startup_cpu_s": _startup_cpu[0] if _startup_cpu else None, "tests": _tests}))
 
@@ -100,6 +100,7 @@ def run(pytest_args: list[str]) -> dict[str, Any]:
     after = machine_speed()
     workers = {}
     modules: dict[str, dict[str, float]] = {}
+    every_test = []
     for name, figures in sorted(processes.items()):
         tests = figures["tests"]
         if not tests:
@@ -108,6 +109,7 @@ def run(pytest_args: list[str]) -> dict[str, Any]:
                          "tests_cpu_s": sum(cpu for _, cpu, _ in tests),
                          "tests_wall_s": sum(w for _, _, w in tests), "tests": len(tests)}
         for node, cpu, test_wall in tests:
+            every_test.append({"test": node, "worker": name, "cpu_s": cpu, "wall_s": test_wall})
             module = modules.setdefault(node.split("::")[0],
                                         {"cpu_s": 0.0, "wall_s": 0.0, "tests": 0})
             module["cpu_s"] += cpu
@@ -123,6 +125,7 @@ def run(pytest_args: list[str]) -> dict[str, Any]:
         "machine_speed_after": after,
         "workers": workers,
         "modules": dict(sorted(modules.items(), key=lambda item: -item[1]["cpu_s"])),
+        "tests": sorted(every_test, key=lambda test: -test["cpu_s"]),
     }
 
 
@@ -130,7 +133,8 @@ def main() -> None:
     """Print the benchmark's figures (and write them as JSON with ``--json FILE``)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--top", type=int, default=10, help="modules to print (by CPU time)")
-    parser.add_argument("--json", type=Path, help="write the figures as JSON to this file")
+    parser.add_argument("--json", type=Path,
+                        help="write the figures, every test's too, as JSON to this file")
     parser.add_argument("pytest_args", nargs=argparse.REMAINDER,
                         help="after --: arguments for pytest")
     args = parser.parse_args()
