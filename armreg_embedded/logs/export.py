@@ -121,14 +121,14 @@ class _TopicCsv:
         """Write the CSV with its header and remove the body file; return its path."""
         self._body.close()
         width = len(self.columns)
-        with open(self._body_path, newline="", encoding="utf-8") as body:
-            if self._narrowest == width:
-                with open(self.path, "w", newline="", encoding="utf-8") as stream:
-                    csv.writer(stream).writerow(self.columns)
-                    shutil.copyfileobj(body, stream)
+        with open(self._body_path, newline="", encoding="utf-8") as body, \
+                open(self.path, "w", newline="", encoding="utf-8") as stream:
+            writer = csv.writer(stream)
+            writer.writerow(self.columns)
+            if self._narrowest == width:  # every row has every column: the body as it is
+                shutil.copyfileobj(body, stream)
             else:
-                _write_csv(self.path, list(self.columns),
-                           (cells + [""] * (width - len(cells)) for cells in csv.reader(body)))
+                writer.writerows(cells + [""] * (width - len(cells)) for cells in csv.reader(body))
         self._body_path.unlink()
         return self.path
 
