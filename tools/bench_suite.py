@@ -20,7 +20,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Generator
+from collections.abc import Callable, Generator
 from pathlib import Path
 from typing import Any
 
@@ -79,6 +79,18 @@ def machine_speed() -> float:
     return bench_sim.run(5.0)["sim_seconds_per_wall_second"]
 
 
+def _totals(tests: list[dict[str, Any]],
+            group: Callable[[dict[str, Any]], str]) -> dict[str, dict[str, Any]]:
+    """Return the tests' CPU s, wall s and count by group, the most CPU first."""
+    totals: dict[str, dict[str, Any]] = {}
+    for test in tests:
+        total = totals.setdefault(group(test), {"cpu_s": 0.0, "wall_s": 0.0, "tests": 0})
+        total["cpu_s"] += test["cpu_s"]
+        total["wall_s"] += test["wall_s"]
+        total["tests"] += 1
+    return dict(sorted(totals.items(), key=lambda item: -item[1]["cpu_s"]))
+
+
 def run(pytest_args: list[str]) -> dict[str, Any]:
     """Run the suite once with the plugin; return its figures."""
     before = machine_speed()
@@ -98,23 +110,12 @@ def run(pytest_args: list[str]) -> dict[str, Any]:
         processes = {p.stem: json.loads(p.read_text(encoding="utf-8"))
                      for p in Path(folder).glob("*.json")}
     after = machine_speed()
-    workers = {}
-    modules: dict[str, dict[str, float]] = {}
-    every_test = []
-    for name, figures in sorted(processes.items()):
-        tests = figures["tests"]
-        if not tests:
-            continue
-        workers[name] = {"startup_cpu_s": figures["startup_cpu_s"],
-                         "tests_cpu_s": sum(cpu for _, cpu, _ in tests),
-                         "tests_wall_s": sum(w for _, _, w in tests), "tests": len(tests)}
-        for node, cpu, test_wall in tests:
-            every_test.append({"test": node, "worker": name, "cpu_s": cpu, "wall_s": test_wall})
-            module = modules.setdefault(node.split("::")[0],
-                                        {"cpu_s": 0.0, "wall_s": 0.0, "tests": 0})
-            module["cpu_s"] += cpu
-            module["wall_s"] += test_wall
-            module["tests"] += 1
+    every_test = [{"test": node, "worker": name, "cpu_s": cpu, "wall_s": test_wall}
+                  for name, figures in sorted(processes.items())
+                  for node, cpu, test_wall in figures["tests"]]
+    workers = dict(sorted(_totals(every_test, lambda test: test["worker"]).items()))
+    for name, worker in workers.items():
+        worker["startup_cpu_s"] = processes[name]["startup_cpu_s"]
     return {
         "exit_code": os.waitstatus_to_exitcode(status),
         "summary": lines[-1].strip("= ") if lines else "",
@@ -124,7 +125,7 @@ def run(pytest_args: list[str]) -> dict[str, Any]:
         "machine_speed_before": before,
         "machine_speed_after": after,
         "workers": workers,
-        "modules": dict(sorted(modules.items(), key=lambda item: -item[1]["cpu_s"])),
+        "modules": _totals(every_test, lambda test: test["test"].split("::")[0]),
         "tests": sorted(every_test, key=lambda test: -test["cpu_s"]),
     }
 
@@ -146,8 +147,8 @@ def main() -> None:
           f"{figures['machine_speed_after']:.2f}× after")
     for name, worker in figures["workers"].items():
         startup = worker["startup_cpu_s"]
-        print(f"  {name}: {worker['tests']} tests, {worker['tests_wall_s']:.1f} s busy, "
-              f"{worker['tests_cpu_s']:.1f} s CPU"
+        print(f"  {name}: {worker['tests']} tests, {worker['wall_s']:.1f} s busy, "
+              f"{worker['cpu_s']:.1f} s CPU"
               + (f", start-up and collection {startup:.1f} s CPU" if startup else ""))
     print("modules by CPU time (s):")
     for module, spent in list(figures["modules"].items())[:args.top]:
